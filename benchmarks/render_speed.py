@@ -54,18 +54,18 @@ def inputs(B: int, size: int, seed: int = 0):
     return torch.tensor(T, dtype=torch.float32), torch.tensor(K, dtype=torch.float32).expand(B, 3, 3)
 
 
-def time_config(r, B: int, size: int, runs: int) -> dict:
+def time_config(r, B: int, size: int, runs: int, xyz: bool) -> dict:
     T, K = inputs(B, size)
     ids = [1] * B
-    out = r.render(ids, T, K, (size, size))  # warm-up: context, uploads, framebuffers
+    out = r.render(ids, T, K, (size, size), xyz=xyz)  # warm-up: context, uploads, framebuffers
     secs = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        r.render(ids, T, K, (size, size))
+        r.render(ids, T, K, (size, size), xyz=xyz)
         secs.append(time.perf_counter() - t0)
     med = statistics.median(secs)
     return {
-        "size": size, "batch": B, "runs": runs, "median_s_per_call": med,
+        "size": size, "batch": B, "xyz": xyz, "runs": runs, "median_s_per_call": med,
         "renders_per_s": B / med, "foreground_fraction": float(out.mask.float().mean()),
     }
 
@@ -84,9 +84,12 @@ def main(argv=None) -> int:
         runs = 3 if (args.quick and be == "torch") else args.runs
         for size in (256, 128):
             for B in (1, 16):
-                row = {"backend": be, "culling": bool(r.meshes[1].cull), **time_config(r, B, size, runs)}
-                rows.append(row)
-                print(f"{be:6s} {size}x{size} batch {B:2d}: {row['renders_per_s']:8.1f} renders/s", flush=True)
+                # xyz=False is what the pipeline asks for (rgb + depth); xyz=True adds the model-xyz target
+                for xyz in (False, True):
+                    row = {"backend": be, "culling": bool(r.meshes[1].cull), **time_config(r, B, size, runs, xyz)}
+                    rows.append(row)
+                    print(f"{be:6s} {size}x{size} batch {B:2d} xyz {xyz!s:5s}: {row['renders_per_s']:8.1f} "
+                          "renders/s", flush=True)
         if be == "gl":
             gl_info = r._ctx.info.get("GL_RENDERER")
     import moderngl
@@ -101,11 +104,14 @@ def main(argv=None) -> int:
         f"torch {meta['torch']}; moderngl {meta['moderngl']} on {gl_info}; load average at the end "
         f"{json.dumps(meta['load_average'])}.",
         f"Mesh: {mesh.name}, {len(mesh.faces)} faces, UV texture; closed, so back faces are culled.", "",
-        "| backend | size | batch | renders/s | ms/call | foreground |", "|---|---|---|---|---|---|",
+        "Outputs: `rgb+depth` is what training, refinement, synthesis and evaluation ask for "
+        "(`render(..., xyz=False)`); `+xyz` adds the model-coordinate map.", "",
+        "| backend | size | batch | outputs | renders/s | ms/call | foreground |", "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         lines.append(
-            f"| {row['backend']} | {row['size']}x{row['size']} | {row['batch']} | {row['renders_per_s']:.1f} "
+            f"| {row['backend']} | {row['size']}x{row['size']} | {row['batch']} | "
+            f"{'rgb+depth+xyz' if row['xyz'] else 'rgb+depth'} | {row['renders_per_s']:.1f} "
             f"| {1000 * row['median_s_per_call']:.2f} | {row['foreground_fraction']:.2f} |"
         )
     write_text_atomic(OUT / "render_speed.md", "\n".join(lines) + "\n")

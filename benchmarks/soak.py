@@ -192,24 +192,27 @@ def soak_test(tmp: Path, args) -> dict:
 
 
 def write_md(path: Path, res: dict, cmd: str) -> None:
-    a, b, hw = res["load"], res["soak"], res["hardware"]
+    """Markdown of whichever parts ran ((a) load, (b) soak)."""
+    a, b, hw = res.get("load"), res.get("soak"), res["hardware"]
     lines = [f"# soak{' (quick smoke run, not the full benchmark)' if res['quick'] else ''}", "",
-             f"`{cmd}`", "",
-             "## (a) one refine call on many instances, under a memory budget", "",
+             f"`{cmd}`", ""]
+    if a is not None:
+        lines += ["## (a) one refine call on many instances, under a memory budget", "",
              f"`scflow refine` subprocess, {a['preset']}, iters {a['iters']}, batch size {a['batch_size']}, "
              f"--memory-mb {a['memory_mb']} ({a['instances_per_network_call']} instances per network call); demo split repeated to {a['images']} images.", "",
              "| run | instances | wall s | peak RSS MB |", "|---|---|---|---|",
              f"| small | {a['small_instances']} | {a['small']['wall_s']} | {a['small']['peak_rss_mb']} |",
              f"| full | {a['instances']} | {a['full']['wall_s']} | {a['full']['peak_rss_mb']} |", "",
              f"Peak growth from {a['small_instances']} to {a['instances']} instances: {a['peak_growth_mb']} MB "
-             f"(bounded: {a['bounded']}); {a['ms_per_instance']} ms/instance; {a['rows_written']} rows written.", "",
-             "## (b) many single-instance refine calls", "",
+             f"(bounded: {a['bounded']}); {a['ms_per_instance']} ms/instance; {a['rows_written']} rows written.", ""]
+    if b is not None:
+        lines += ["## (b) many single-instance refine calls", "",
              f"{b['calls']} calls of `Refiner.refine`, {b['preset']}; RSS every {b['every']} calls after "
              f"{b['warmup']} warm-up calls; {b['ms_per_call']} ms/call.", "",
              f"RSS growth after warm-up: **{b['growth_mb']} MB** (slope {b['slope_mb_per_1000_calls']} MB per "
              f"1000 calls); pass (growth < {b['max_growth_mb']} MB): **{b['pass']}**.", "",
-             "| calls | RSS MB |", "|---|---|", *[f"| {c} | {r} |" for c, r in b["rss_mb"]], "",
-             f"Hardware: {hw['cpu']}, {hw['cores']} cores, torch {hw['torch']} ({hw['torch_threads']} threads); "
+             "| calls | RSS MB |", "|---|---|", *[f"| {c} | {r} |" for c, r in b["rss_mb"]], ""]
+    lines += [f"Hardware: {hw['cpu']}, {hw['cores']} cores, torch {hw['torch']} ({hw['torch_threads']} threads); "
              f"load average (1 min) {hw['load_avg_1min_at_start']:.2f} at start.", ""]
     from scflow.io_utils import write_text_atomic
 
@@ -247,12 +250,12 @@ def main(argv=None) -> int:
     from scflow.io_utils import write_json_atomic
 
     res["load_avg_1min_at_end"] = (load_average() or [float("nan")])[0]
-    name = "soak_quick" if args.quick else "soak"
+    name = "soak_quick" if args.quick else ("soak" if not (args.skip_load or args.skip_soak)
+                                            else "soak_calls" if args.skip_load else "soak_load")
 
     cmd = "python benchmarks/soak.py " + " ".join(argv if argv is not None else sys.argv[1:])
     write_json_atomic(RESULTS / f"{name}.json", res)
-    if "load" in res and "soak" in res:
-        write_md(RESULTS / f"{name}.md", res, cmd.strip())
+    write_md(RESULTS / f"{name}.md", res, cmd.strip())
     ok = res.get("load", {}).get("bounded", True) and res.get("soak", {}).get("pass", True)
     print(f"{'PASS' if ok else 'FAIL'}: wrote {RESULTS / name}.json")
     return 0 if ok else 1

@@ -131,6 +131,18 @@ def test_outputs_types_shapes(renderers, be):
     assert renderers[be].meshes[1].cull == 1 and renderers[be].meshes[3].cull == 0  # closed / open
 
 
+@pytest.mark.parametrize("be", BACKENDS)
+def test_without_xyz_gives_the_same_rgb_and_depth(renderers, be):
+    """xyz=False (the pipeline's call: one GL target instead of two) changes nothing else, in either order."""
+    args = ([1, 2, 3], torch.stack(POSES[:3]), K0.expand(3, 3, 3), SIZE)
+    lean = renderers[be].render(*args, xyz=False)
+    full = renderers[be].render(*args)
+    again = renderers[be].render(*args, xyz=False)
+    assert lean.xyz is None and full.xyz is not None
+    for o in (lean, again):
+        assert torch.equal(o.rgb, full.rgb) and torch.equal(o.depth, full.depth) and torch.equal(o.mask, full.mask)
+
+
 @pytest.mark.parametrize("mesh_id,tm", [(1, SPHERE), (2, BOX)])
 def test_backends_match_raycast(renderers, mesh_id, tm):
     for T in POSES:

@@ -271,7 +271,7 @@ def render_references(renderer, batch: dict, objects: ObjectSet, size: int,
     -> render (B,3,S,S) float32 in [0,1], depth0 (B,S,S) float32 mm, both on `device`.
     """
     ids = [int(o) for o in batch["obj_id"].tolist()]
-    out = renderer.render(ids, batch["T0"], batch["K"], (size, size))
+    out = renderer.render(ids, batch["T0"], batch["K"], (size, size), xyz=False)
     render = out.rgb.permute(0, 3, 1, 2).float().contiguous()
     return render.to(device), out.depth.float().to(device)
 

@@ -410,7 +410,7 @@ class Refiner:
                 real[rows] = crop_images(src, ct.M[rows], S, pad=0.5)
             _sync(dev)
             t1 = time.perf_counter()
-            ren = self.renderer.render(ids, T, ct.K_crop, (S, S))
+            ren = self.renderer.render(ids, T, ct.K_crop, (S, S), xyz=False)
             rgb = ren.rgb.to(dev).permute(0, 3, 1, 2).contiguous().float()
             depth = ren.depth.to(dev).float()
             if self.channels_last:

@@ -286,7 +286,7 @@ def render_scene(renderer, objects: list[SceneObject], radii: dict[int, float], 
     n = len(objects)
     poses = torch.from_numpy(np.stack([o.T for o in objects]).astype(np.float32))
     Ks = torch.from_numpy(np.repeat(Kc[None].astype(np.float32), n, 0))
-    out = renderer.render([o.obj_id for o in objects], poses, Ks, (y1 - y0 + 1, x1 - x0 + 1), light)
+    out = renderer.render([o.obj_id for o in objects], poses, Ks, (y1 - y0 + 1, x1 - x0 + 1), light, xyz=False)
     mask_roi = out.mask.cpu().numpy()
     # The part of the render box inside the image, in box rows/cols [box] and image rows/cols [ia:ib, ja:jb].
     ia, ib = max(0, y0), min(height - 1, y1) + 1

@@ -45,7 +45,7 @@ def render_masks(renderer, obj_ids: Sequence[int], poses: Tensor, K: Tensor, hw:
     K = torch.as_tensor(K, dtype=torch.float32)
     out = []
     for i in range(0, len(obj_ids), chunk):
-        r = renderer.render(list(obj_ids[i:i + chunk]), poses[i:i + chunk], K[i:i + chunk], tuple(hw))
+        r = renderer.render(list(obj_ids[i:i + chunk]), poses[i:i + chunk], K[i:i + chunk], tuple(hw), xyz=False)
         out.append(r.mask.cpu().numpy())
     return np.concatenate(out) if out else np.zeros((0,) + tuple(hw), bool)
 
@@ -81,7 +81,7 @@ def iteration_strip(renderer, image: np.ndarray, K: np.ndarray, obj_id: int, poi
     n = len(iter_poses)
     keep = sorted(set(np.linspace(0, n - 1, min(n, max_tiles - 1)).round().astype(int).tolist())) if n else []
     poses = torch.cat([T0] + [torch.as_tensor(iter_poses[k], dtype=torch.float32).reshape(1, 4, 4) for k in keep])
-    r = renderer.render([int(obj_id)] * len(poses), poses, ct.K_crop.expand(len(poses), 3, 3), (tile, tile))
+    r = renderer.render([int(obj_id)] * len(poses), poses, ct.K_crop.expand(len(poses), 3, 3), (tile, tile), xyz=False)
     rgb, mask = r.rgb.cpu().numpy(), r.mask.cpu().numpy()
     real8 = (real * 255).clip(0, 255).astype(np.uint8)
     tiles = [_label(draw_contours(real8, [mask[0]], [RED], 1), "input")]

@@ -166,7 +166,7 @@ def _render_depths(renderer, obj_ids: list[int], poses: list[np.ndarray], K: np.
         ids = obj_ids[a:a + chunk]
         P = torch.as_tensor(np.stack(poses[a:a + chunk]), dtype=torch.float32)
         Kb = torch.as_tensor(np.repeat(K[None], len(ids), 0), dtype=torch.float32)
-        out += list(renderer.render(ids, P, Kb, size).depth.cpu().numpy())
+        out += list(renderer.render(ids, P, Kb, size, xyz=False).depth.cpu().numpy())
     return out
 
 

@@ -21,12 +21,13 @@ MIN_NEAR_MM = 1.0
 
 @dataclass
 class RenderOutput:
-    """rgb (B,H,W,3) float32 [0,1]; depth (B,H,W) float32 mm; mask (B,H,W) bool; xyz (B,H,W,3) float32 mm."""
+    """rgb (B,H,W,3) float32 [0,1]; depth (B,H,W) float32 mm; mask (B,H,W) bool; xyz (B,H,W,3) float32 mm,
+    or None when render(..., xyz=False) was asked (the pipeline back-projects depth instead)."""
 
     rgb: torch.Tensor
     depth: torch.Tensor
     mask: torch.Tensor
-    xyz: torch.Tensor
+    xyz: torch.Tensor | None
 
 
 @dataclass
@@ -53,6 +54,7 @@ class Renderer(Protocol):
         K: torch.Tensor,
         size: tuple[int, int],
         light: Light | list[Light] | None = None,
+        xyz: bool = True,
     ) -> RenderOutput: ...
 
 

@@ -1,7 +1,8 @@
 """moderngl + headless EGL renderer (Mesa llvmpipe on CPU machines).
 
-One render() call draws its B items into B viewports stacked in one tall float32 framebuffer with two
-render targets (rgb + linear camera z, model xyz) and reads each target back once. The projection comes
+One render() call draws its B items into B viewports stacked in one tall float32 framebuffer with one
+render target (rgb + linear camera z) or two (plus model xyz, when asked) and reads each target back once.
+The pipeline never asks for xyz (it back-projects depth): one target is ~1.5x faster on llvmpipe. The projection comes
 straight from K without a y flip, so GL window row r is image row r and window x = u + 0.5 (pixel centres
 at integer u, v); outward faces are then wound clockwise in window space. Back faces are culled only
 for closed meshes (open meshes show their insides).
@@ -64,7 +65,6 @@ void main() {
 """
 
 _FRAGMENT = """
-#version 330
 uniform sampler2D tex;
 uniform int use_tex;
 uniform vec3 light_dir;
@@ -79,7 +79,9 @@ flat in vec3 v_v;
 flat in vec3 v_iz;
 flat in mat3 v_corners;
 layout(location = 0) out vec4 out_rgbz;
+#ifdef WITH_XYZ
 layout(location = 1) out vec4 out_xyz;
+#endif
 void main() {
     // textures are uploaded top row first at t = 0, OBJ v = 0 is the bottom row
     vec3 c = use_tex == 1 ? texture(tex, vec2(v_uv.x, 1.0 - v_uv.y)).rgb : v_col;
@@ -96,9 +98,10 @@ void main() {
     e = e / (e.x + e.y + e.z);
     vec3 w = e * v_iz;
     float z = 1.0 / (w.x + w.y + w.z);
-    vec3 xm = v_corners * (w * z);
     out_rgbz = vec4(clamp(c * s, 0.0, 1.0), z);
-    out_xyz = vec4(xm, 1.0);
+#ifdef WITH_XYZ
+    out_xyz = vec4(v_corners * (w * z), 1.0);
+#endif
 }
 """
 
@@ -150,7 +153,7 @@ class GLRenderer:
         self.meshes: dict[int, MeshArrays] = {}
         self._ctx = None
         self._ctx_pid: int | None = None
-        self._prog = None
+        self._progs: dict[bool, object] = {}
         self._dummy_tex = None
         self._gpu: dict[int, tuple] = {}
         self._fbos: OrderedDict = OrderedDict()
@@ -166,7 +169,8 @@ class GLRenderer:
         old = self._gpu.pop(int(obj_id), None)
         if old is not None and self._ctx is not None:
             with self._ctx:
-                for res in old:
+                vbo, vaos, tex = old
+                for res in (vbo, *vaos.values(), tex):
                     if res is not None and res is not self._dummy_tex:
                         res.release()
         if self._fallback is not None:
@@ -185,8 +189,11 @@ class GLRenderer:
 
         ctx = create_egl_context()
         self._ctx, self._ctx_pid = ctx, os.getpid()
-        self._prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
-        self._prog["tex"].value = 0
+        for with_xyz in (False, True):
+            head = "#version 330\n" + ("#define WITH_XYZ\n" if with_xyz else "")
+            prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=head + _FRAGMENT)
+            prog["tex"].value = 0
+            self._progs[with_xyz] = prog
         self._dummy_tex = ctx.texture((1, 1), 3, data=np.zeros(3, np.float32).tobytes(), dtype="f4")
         vp = ctx.info.get("GL_MAX_VIEWPORT_DIMS", (16384, 16384))
         self._max_dim = int(min(min(vp), ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)))
@@ -194,9 +201,11 @@ class GLRenderer:
         ctx.cull_face = "back"
         return ctx
 
-    def _mesh_gpu(self, obj_id: int):
+    def _mesh_gpu(self, obj_id: int, with_xyz: bool):
+        """-> (vbo, vao of the program with/without the xyz target, texture)."""
         if obj_id in self._gpu:
-            return self._gpu[obj_id]
+            vbo, vaos, tex = self._gpu[obj_id]
+            return vbo, vaos[with_xyz], tex
         m, ctx = self.meshes[obj_id], self._ctx
         uv = m.uv if m.uv is not None else np.zeros((len(m.vertices), 2), np.float32)
         per_vertex = np.concatenate([m.vertices, m.normals, m.colors, uv], axis=1).astype(np.float32)
@@ -204,9 +213,8 @@ class GLRenderer:
         corners = np.repeat(m.vertices[m.faces].reshape(-1, 1, 9), 3, axis=1)
         data = np.concatenate([per_vertex[m.faces], corners], axis=2)
         vbo = ctx.buffer(np.ascontiguousarray(data, dtype=np.float32).tobytes())
-        vao = ctx.vertex_array(
-            self._prog, [(vbo, "3f 3f 3f 2f 9f", "in_pos", "in_norm", "in_col", "in_uv", "in_corners")]
-        )
+        vaos = {k: ctx.vertex_array(p, [(vbo, "3f 3f 3f 2f 9f", "in_pos", "in_norm", "in_col", "in_uv",
+                                         "in_corners")]) for k, p in self._progs.items()}
         tex = self._dummy_tex
         if m.texture is not None:
             th, tw = m.texture.shape[:2]
@@ -215,17 +223,17 @@ class GLRenderer:
 
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = True
-        self._gpu[obj_id] = (vbo, vao, tex)
-        return self._gpu[obj_id]
+        self._gpu[obj_id] = (vbo, vaos, tex)
+        return vbo, vaos[with_xyz], tex
 
-    def _framebuffer(self, H: int, W: int, tiles: int):
-        key = (H, W, tiles)
+    def _framebuffer(self, H: int, W: int, tiles: int, targets: int):
+        key = (H, W, tiles, targets)
         if key in self._fbos:
             self._fbos.move_to_end(key)
             return self._fbos[key]
         ctx = self._ctx
         size = (W, H * tiles)
-        rbs = [ctx.renderbuffer(size, components=4, dtype="f4") for _ in range(2)]
+        rbs = [ctx.renderbuffer(size, components=4, dtype="f4") for _ in range(targets)]
         depth = ctx.depth_renderbuffer(size)
         fbo = ctx.framebuffer(color_attachments=rbs, depth_attachment=depth)
         self._fbos[key] = (fbo, rbs, depth)
@@ -249,10 +257,12 @@ class GLRenderer:
         K: torch.Tensor,
         size: tuple[int, int],
         light: Light | list[Light] | None = None,
+        xyz: bool = True,
     ) -> RenderOutput:
-        """Render B items (obj_ids[b], poses[b] (4,4), K[b] (3,3)) at size (H, W) -> RenderOutput."""
+        """Render B items (obj_ids[b], poses[b] (4,4), K[b] (3,3)) at size (H, W) -> RenderOutput
+        (xyz=False: no model-coordinate target, RenderOutput.xyz is None)."""
         if self._fallback is not None:
-            return self._fallback.render(obj_ids, poses, K, size, light)
+            return self._fallback.render(obj_ids, poses, K, size, light, xyz)
         bt = check_batch(obj_ids, poses, K, size, light, self.meshes)
         try:
             self._context()
@@ -265,35 +275,37 @@ class GLRenderer:
             self._fallback = TorchRenderer(device=self.device, cull=self.cull)
             for o, m in self.meshes.items():
                 self._fallback.add_mesh(o, m)
-            return self._fallback.render(obj_ids, poses, K, size, light)
+            return self._fallback.render(obj_ids, poses, K, size, light, xyz)
         H, W = bt.size
         B = len(bt.obj_ids)
         per = self._tiles_per_chunk(H, W)
-        rgbz, xyz = [], []
+        rgbz, xyzs = [], []
         # Several GL renderers may live in one process (refine, then evaluate VSD): make ours current,
         # or the draw calls land in whichever context was current last.
         with self._ctx:
             for s in range(0, B, per):
-                a, b = self._render_chunk(bt, range(s, min(B, s + per)))
+                a, b = self._render_chunk(bt, range(s, min(B, s + per)), xyz)
                 rgbz.append(a)
-                xyz.append(b)
+                xyzs.append(b)
         a = (np.concatenate(rgbz) if len(rgbz) > 1 else rgbz[0]).reshape(B, H, W, 4)
-        x = (np.concatenate(xyz) if len(xyz) > 1 else xyz[0]).reshape(B, H, W, 4)
         # split the targets in numpy: small single-threaded copies beat torch's thread pool here
         depth = np.ascontiguousarray(a[..., 3])
-        out = (np.ascontiguousarray(a[..., :3]), depth, depth > 0, np.ascontiguousarray(x[..., :3]))
-        rgb, depth, mask, xyz_m = (torch.from_numpy(v).to(self.device) for v in out)
-        return RenderOutput(rgb=rgb, depth=depth, mask=mask, xyz=xyz_m)
+        out = [np.ascontiguousarray(a[..., :3]), depth, depth > 0]
+        if xyz:
+            x = (np.concatenate(xyzs) if len(xyzs) > 1 else xyzs[0]).reshape(B, H, W, 4)
+            out.append(np.ascontiguousarray(x[..., :3]))
+        t = [torch.from_numpy(v).to(self.device) for v in out]
+        return RenderOutput(rgb=t[0], depth=t[1], mask=t[2], xyz=t[3] if xyz else None)
 
-    def _render_chunk(self, bt, items: range) -> tuple[np.ndarray, np.ndarray]:
-        """Draw `items` into tiles 0..n-1 of one framebuffer; -> rgbz, xyz arrays (n*H, W, 4)."""
+    def _render_chunk(self, bt, items: range, with_xyz: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Draw `items` into tiles 0..n-1 of one framebuffer; -> rgbz, xyz (or None) arrays (n*H, W, 4)."""
         import moderngl
 
-        ctx, prog = self._ctx, self._prog
+        ctx, prog = self._ctx, self._progs[with_xyz]
         H, W = bt.size
         n = len(items)
         tiles = 1 << (n - 1).bit_length()  # power-of-two sizes keep the framebuffer cache small
-        fbo = self._framebuffer(H, W, tiles)[0]
+        fbo = self._framebuffer(H, W, tiles, 2 if with_xyz else 1)[0]
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         P = bt.poses.numpy()
@@ -301,7 +313,7 @@ class GLRenderer:
         prog["size"].value = (float(W), float(H))
         for k, b in enumerate(items):
             obj = bt.obj_ids[b]
-            vbo, vao, tex = self._mesh_gpu(obj)
+            vbo, vao, tex = self._mesh_gpu(obj, with_xyz)
             ctx.viewport = (0, k * H, W, H)
             prog["R"].write(np.ascontiguousarray(P[b, :3, :3].T).tobytes())  # GLSL mat3 is column-major
             prog["t"].write(np.ascontiguousarray(P[b, :3, 3]).tobytes())
@@ -320,11 +332,11 @@ class GLRenderer:
                 ctx.enable(moderngl.CULL_FACE)
                 ctx.front_face = "cw" if orient > 0 else "ccw"
             vao.render(moderngl.TRIANGLES)
-        out = []
-        for att in (0, 1):
+        out = [None, None]
+        for att in ((0, 1) if with_xyz else (0,)):
             buf = np.empty((n * H, W, 4), np.float32)
             fbo.read_into(buf, viewport=(0, 0, W, n * H), components=4, attachment=att, dtype="f4")
-            out.append(buf)
+            out[att] = buf
         return out[0], out[1]
 
     def release(self) -> None:

@@ -53,8 +53,10 @@ class TorchRenderer:
         K: torch.Tensor,
         size: tuple[int, int],
         light: Light | list[Light] | None = None,
+        xyz: bool = True,
     ) -> RenderOutput:
-        """Render B items (obj_ids[b], poses[b] (4,4), K[b] (3,3)) at size (H, W) -> RenderOutput."""
+        """Render B items (obj_ids[b], poses[b] (4,4), K[b] (3,3)) at size (H, W) -> RenderOutput
+        (xyz=False: no model-coordinate map, RenderOutput.xyz is None)."""
         bt = check_batch(obj_ids, poses, K, size, light, self.meshes)
         H, W = bt.size
         B = len(bt.obj_ids)
@@ -65,7 +67,7 @@ class TorchRenderer:
         zbuf = torch.full((B * H * W,), _SENTINEL, dtype=torch.int64, device=dev)
         fp = _face_setup(packed, near, far, H, W)
         _rasterise(fp, zbuf, H, W, near, far, self.max_candidates)
-        return self._shade(bt, packed, fp, zbuf, P)
+        return self._shade(bt, packed, fp, zbuf, P, xyz)
 
     def _pack(self, ids: list[int], P: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
         """Concatenate the B meshes: camera-frame vertices, projections and faces with global indices."""
@@ -88,14 +90,14 @@ class TorchRenderer:
             "vitem": torch.cat(vitem), "orient": torch.cat(orient),
         }
 
-    def _shade(self, bt, packed, fp, zbuf, P) -> RenderOutput:
+    def _shade(self, bt, packed, fp, zbuf, P, want_xyz: bool = True) -> RenderOutput:
         """Pass 2: interpolate model xyz, normals, colour / uv of the winning face at every covered pixel."""
         H, W = bt.size
         B = len(bt.obj_ids)
         dev = self.device
         rgb = torch.zeros(B * H * W, 3, device=dev)
         depth = torch.zeros(B * H * W, device=dev)
-        xyz = torch.zeros(B * H * W, 3, device=dev)
+        xyz = torch.zeros(B * H * W, 3, device=dev) if want_xyz else None
         pix = torch.nonzero(zbuf != _SENTINEL).squeeze(1)
         if len(pix):
             key = zbuf[pix]
@@ -118,9 +120,10 @@ class TorchRenderer:
             self._apply_textures(bt.obj_ids, item, interp["uv"], col)
             rgb[pix] = (col * (amb[item] + dif[item] * ndl)[:, None]).clamp(0.0, 1.0)
             depth[pix] = z
-            xyz[pix] = interp["v"]
+            if want_xyz:
+                xyz[pix] = interp["v"]
         depth = depth.view(B, H, W)
-        return RenderOutput(rgb.view(B, H, W, 3), depth, depth > 0, xyz.view(B, H, W, 3))
+        return RenderOutput(rgb.view(B, H, W, 3), depth, depth > 0, None if xyz is None else xyz.view(B, H, W, 3))
 
     def _vertex_attrs(self, ids: list[int]) -> dict[str, torch.Tensor]:
         return {k: torch.cat([self._t[o][k] for o in ids]) for k in ("v", "n", "c", "uv")}
