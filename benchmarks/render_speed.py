@@ -70,6 +70,56 @@ def time_config(r, B: int, size: int, runs: int, xyz: bool) -> dict:
     }
 
 
+_FLOOR_VS = """#version 330
+uniform mat3 R; uniform vec3 t; uniform mat3 K; uniform vec2 size;
+in vec3 in_pos;
+void main() { vec3 xc = R * in_pos + t; vec3 p = K * xc;
+  gl_Position = vec4(2.0 * (p.x + 0.5 * xc.z) / size.x - xc.z, 2.0 * (p.y + 0.5 * xc.z) / size.y - xc.z,
+                     0.5 * xc.z, xc.z); }"""
+_FLOOR_FS = """#version 330
+layout(location = 0) out vec4 out_rgbz;
+void main() { out_rgbz = vec4(1.0); }"""
+
+
+def gl_floor(r, B: int, size: int, runs: int) -> dict:
+    """The llvmpipe floor: the same triangles, viewports and framebuffer as GLRenderer, drawn with a
+    minimal shader pair (no texture, shading or exact depth) and no readback -> draws/s. What the
+    real shaders can at best approach on this CPU."""
+    import moderngl
+
+    T, K = inputs(B, size)
+    r.render([1] * B, T, K, (size, size), xyz=False)  # context, mesh upload, framebuffer
+    ctx = r._ctx
+    with ctx:
+        prog = ctx.program(vertex_shader=_FLOOR_VS, fragment_shader=_FLOOR_FS)
+        vbo = r._mesh_gpu(1, False)[0]
+        vao = ctx.vertex_array(prog, [(vbo, "3f 3x4 3x4 2x4 9x4", "in_pos")])
+        fbo = r._framebuffer(size, size, 1 << (B - 1).bit_length(), 1)[0]
+        prog["size"].value = (float(size), float(size))
+        prog["K"].write(np.ascontiguousarray(K[0].numpy().T).tobytes())
+
+        def draw():
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            for k in range(B):
+                ctx.viewport = (0, k * size, size, size)
+                prog["R"].write(np.ascontiguousarray(T[k, :3, :3].numpy().T).tobytes())
+                prog["t"].write(np.ascontiguousarray(T[k, :3, 3].numpy()).tobytes())
+                vao.render(moderngl.TRIANGLES)
+            ctx.finish()
+
+        draw()
+        secs = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            draw()
+            secs.append(time.perf_counter() - t0)
+        vao.release()
+        prog.release()
+    med = statistics.median(secs)
+    return {"size": size, "batch": B, "runs": runs, "median_s_per_call": med, "draws_per_s": B / med}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7)
@@ -77,7 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--backends", default="gl,torch")
     args = ap.parse_args(argv)
     mesh = soccerball()
-    rows, gl_info = [], None
+    rows, gl_info, floor = [], None, []
     for be in args.backends.split(","):
         r = create_renderer(be)
         r.add_mesh(1, mesh)
@@ -92,12 +142,15 @@ def main(argv=None) -> int:
                           "renders/s", flush=True)
         if be == "gl":
             gl_info = r._ctx.info.get("GL_RENDERER")
+            floor = [gl_floor(r, B, size, runs) for size in (256, 128) for B in (1, 16)]
+            for f in floor:
+                print(f"gl floor {f['size']}x{f['size']} batch {f['batch']:2d}: {f['draws_per_s']:8.1f} draws/s", flush=True)
     import moderngl
 
     meta = {**describe(), "moderngl": moderngl.__version__, "gl_renderer": gl_info,
             "mesh": {"name": mesh.name, "faces": int(len(mesh.faces))}}
     OUT.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(OUT / "render_speed.json", {"meta": meta, "results": rows})
+    write_json_atomic(OUT / "render_speed.json", {"meta": meta, "results": rows, "gl_floor": floor})
     lines = [
         "# Render speed (renders/s, median of timed runs after warm-up)", "",
         f"CPU: {meta['cpu']} ({meta['cpu_count']} cores, torch threads {meta['torch_threads']}); "
@@ -114,6 +167,11 @@ def main(argv=None) -> int:
             f"{'rgb+depth+xyz' if row['xyz'] else 'rgb+depth'} | {row['renders_per_s']:.1f} "
             f"| {1000 * row['median_s_per_call']:.2f} | {row['foreground_fraction']:.2f} |"
         )
+    if floor:
+        lines += ["", "GL floor on this machine: the same triangles, viewports and framebuffer drawn with a minimal "
+                  "shader pair (no texture, shading or exact depth, no readback), i.e. what llvmpipe itself costs:", "",
+                  "| size | batch | draws/s |", "|---|---|---|",
+                  *[f"| {f['size']}x{f['size']} | {f['batch']} | {f['draws_per_s']:.1f} |" for f in floor]]
     write_text_atomic(OUT / "render_speed.md", "\n".join(lines) + "\n")
     return 0
 
