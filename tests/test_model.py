@@ -9,6 +9,7 @@ from scflow.config import count_parameters, get_preset
 from scflow.geometry import (axis_angle_to_matrix, depth_to_object_points, geodesic_angle, make_pose,
                              pose_induced_flow)
 from scflow.losses import sequence_loss
+from scflow.errors import InputError
 from scflow.model import SCFlow
 from scflow.model.corr import CorrBlock
 from scflow.model.pnp import pnp_poses
@@ -325,6 +326,22 @@ def test_return_flows_false_gives_same_poses():
         a, b = net(*inp), net(*inp, return_flows=False)
     assert b["flows"] == [] and b["masks"] == []
     assert all(torch.allclose(x, y, atol=1e-5) for x, y in zip(a["poses"], b["poses"]))
+
+
+def test_return_flows_last_gives_the_final_flow_and_mask_only():
+    """The Refiner's mode: full-resolution flow and mask of the last iteration only, equal to the full run's."""
+    cfg = _tiny(iters=4)
+    net = SCFlow(cfg).eval()
+    _perturb_outputs(net)
+    inp = _inputs(cfg)
+    with torch.no_grad():
+        a, b = net(*inp), net(*inp, return_flows="last")
+    assert len(a["flows"]) == 4 and len(b["flows"]) == 1 and len(b["masks"]) == 1
+    assert torch.allclose(a["flows"][-1], b["flows"][0], atol=1e-4)
+    assert torch.allclose(a["masks"][-1], b["masks"][0], atol=1e-6)
+    assert all(torch.allclose(x, y, atol=1e-5) for x, y in zip(a["poses"], b["poses"]))
+    with pytest.raises(InputError):
+        net(*inp, return_flows="first")
 
 
 def test_pnp_forward_wiring_recovers_pose_when_the_flow_is_exact():

@@ -419,7 +419,7 @@ class Refiner:
             _sync(dev)
             t2 = time.perf_counter()
             with torch.inference_mode(), autocast(dev, self.precision):
-                o = self.model(real, rgb, depth, ct.K_crop, T, oidx, iters=iters)
+                o = self.model(real, rgb, depth, ct.K_crop, T, oidx, iters=iters, return_flows="last")
             poses = [p.float() for p in o["poses"]][-iters:]
             # A diverged item (non-finite pose) keeps the cycle's start pose, with confidence 0.
             bad = ~torch.isfinite(poses[-1]).flatten(1).all(1)

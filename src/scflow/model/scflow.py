@@ -94,7 +94,7 @@ class SCFlow(nn.Module):
 
     def forward(self, real: Tensor, render: Tensor, depth0: Tensor, K: Tensor, T0: Tensor,
                 obj_index: Tensor, iters: int | None = None, run_pnp: bool | None = None,
-                return_flows: bool = True) -> dict:
+                return_flows: bool | str = True) -> dict:
         """real, render (B,3,S,S) in [0,1]; depth0 (B,S,S) mm rendered at T0; K (B,3,3) crop intrinsics;
         T0 (B,4,4) the reference pose; obj_index (B,) long slot index (ModelConfig.object_index).
 
@@ -105,7 +105,9 @@ class SCFlow(nn.Module):
         centre (its pose-induced flow), exactly as at test time. Free lookup + PnP (PFA) trains without
         PnP; `poses` is then empty. Either way the PnP variants train on flow (+ mask) losses only: their
         poses carry no gradient. return_flows=False skips the full-resolution flows and masks (both lists
-        empty): faster inference.
+        empty): faster inference; "last" computes them for the final iteration only (lists of length 1;
+        what the Refiner's confidence needs). "last" saves work with the shape lookup only: the free
+        lookup accumulates its full-resolution flow over the iterations.
         """
         cfg = self.cfg
         iters = cfg.iters if iters is None else int(iters)
@@ -133,7 +135,12 @@ class SCFlow(nn.Module):
             X = depth_to_object_points(depth0.to(real.dtype), K, T)
         hs = S // 8
         Xc, vc, uvc = cell_centre_points(X, fg)
-        full = return_flows or use_pnp
+        if return_flows not in (True, False, "last"):
+            raise InputError("SCFlow.forward return_flows", f"must be True, False or 'last', got {return_flows!r}")
+        only_last = return_flows == "last" and shape_lookup and not use_pnp
+
+        def full_at(k: int) -> bool:  # full-resolution flow (and mask) wanted at iteration k
+            return (k == iters - 1) if only_last else bool(return_flows) or use_pnp
         coords0 = pixel_grid(hs, hs, real.device, real.dtype).permute(2, 0, 1)[None]  # (1,2,h,w)
         # Pose-induced flow of the current pose: zero at T0 (X was back-projected from it).
         pif_full = real.new_zeros(B, 2, S, S)
@@ -142,7 +149,8 @@ class SCFlow(nn.Module):
         flow_full = pif_full
         poses, flows, masks = [], [], []
 
-        for _ in range(iters):
+        for k in range(iters):
+            full = full_at(k)
             # 4. Lookup centre: pose-induced flow (shape) or the accumulated own flow (free). Detached.
             if shape_lookup:
                 look, look_full = pif.detach(), pif_full.detach()
@@ -181,7 +189,7 @@ class SCFlow(nn.Module):
             # 7. New pose-induced flow from X under the new (detached) pose, for the next lookup.
             with _fp32_geometry(real):
                 pif = low_res_pose_flow(Xc, vc, uvc, K, T.detach(), hs)
-                if full:
+                if k + 1 < iters and full_at(k + 1):
                     pif_full = pose_induced_flow(X, fg, K, T.detach())
         if not return_flows:
             flows, masks = [], []
