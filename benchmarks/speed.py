@@ -303,10 +303,25 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
 
 
+def _hwm_mb() -> float | None:
+    """VmHWM of /proc/self/status (the high-water mark that clear_refs resets), MB; None if unavailable.
+
+    Not ru_maxrss: after exec it still holds the parent process's high-water mark (Linux keeps the
+    pre-exec maximum), which made every fresh child report the ~2.2 GB of the benchmark parent."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def memory_child(spec: dict) -> int:
     """Fresh process: load the scene, build the refiner, then ONE refine() of N instances (no warm-up: a
     warmed-up allocator keeps freed memory resident and hides the peak). Prints one JSON line: the peak
-    memory of that call above the memory resident just before it (CPU: ru_maxrss after resetting the
+    memory of that call above the memory resident just before it (CPU: VmHWM after resetting the
     high-water mark; CUDA: max_memory_allocated), one-offs (GL context, oneDNN) included."""
     import resource
 
@@ -334,13 +349,18 @@ def memory_child(spec: dict) -> int:
             fn()
             torch.cuda.synchronize(dev)
             return (torch.cuda.max_memory_allocated(dev) - base) / 2 ** 20
-        base = _rss_mb() if _reset_peak_rss() else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        if _reset_peak_rss() and _hwm_mb() is not None:
+            base = _rss_mb()
+            fn()
+            return _hwm_mb() - base
+        base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         fn()
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - base
 
     peak = peak_of(lambda: ref.refine(*args_n))
     measure = ("torch.cuda.max_memory_allocated" if dev.type == "cuda" else
-               "ru_maxrss after resetting the high-water mark" if resettable else "ru_maxrss delta (no reset)")
+               "VmHWM after resetting the high-water mark" if resettable and _hwm_mb() is not None
+               else "ru_maxrss delta (no reset)")
     print(json.dumps({"preset": spec["preset"], "batch": spec["batch"], "instances": n, "chunk": ref.batch_size,
                       "budget_mb": spec.get("budget_mb"), "peak_mb": peak,
                       "per_instance_mb": peak / n, "measure": measure}))

@@ -37,9 +37,9 @@ def _env() -> dict:
 class Proc:
     """`python -m scflow ARGS` with stderr collected by a thread (tqdm writes progress there)."""
 
-    def __init__(self, *args):
+    def __init__(self, *args, new_session: bool = False):
         self.p = subprocess.Popen([sys.executable, "-m", "scflow", *map(str, args)], stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, env=_env())
+                                  stderr=subprocess.PIPE, env=_env(), start_new_session=new_session)
         self.err = b""
         self._t = threading.Thread(target=self._pump, daemon=True)
         self._t.start()
@@ -244,6 +244,28 @@ def test_train_sigkilled_at_random_step_resumes_to_the_same_weights(train_data, 
 
     steps = [int(r["step"]) for r in csv.DictReader(open(run / "metrics.csv"))]
     assert steps == list(range(1, STEPS + 1)), f"killed at {killed_at}: {steps}"
+
+
+class _SelfSignalling(torch.utils.data.Dataset):
+    """Each item sends SIGTERM and SIGINT to the process that loads it (a worker), as a group signal would."""
+
+    def __len__(self):
+        return 4
+
+    def __getitem__(self, k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGINT)
+        return torch.tensor(k)
+
+
+def test_training_workers_leave_sigterm_and_sigint_to_the_main_process():
+    """A SIGTERM to the process group (job schedulers, `kill -- -PGID`) reaches the DataLoader workers too;
+    they must ignore it so that the main process alone turns it into a clean, resumable interrupt
+    (without this a killed worker surfaced as a DataLoader RuntimeError traceback mid-run)."""
+    from scflow.data import make_loader
+
+    got = [int(x) for b in make_loader(_SelfSignalling(), 2, 0, 2, workers=1) for x in b]
+    assert got == [0, 1, 2, 3]
 
 
 def test_checkpoint_killed_between_weights_and_json_stays_loadable(tmp_path, monkeypatch):

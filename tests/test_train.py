@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -279,3 +280,34 @@ def test_training_reduces_pose_error_on_heldout_crops(dataset_root, tmp_path, on
     assert after["add0_mm"] == pytest.approx(before["add0_mm"])
     assert after["epe_px"] < 0.8 * min(after["epe0_px"], before["epe_px"])
     assert after["add_mm"] < after["add0_mm"]
+
+
+def test_init_from_another_variant_copies_the_shared_weights(dataset_root, tmp_path, one_thread):
+    """--init-from across ablation variants (the paper-claims runs start every variant from one flow
+    checkpoint): the trunk is copied, a pose head missing on one side is skipped, another architecture is
+    refused with a one-line CheckpointError."""
+    from scflow.checkpoint import load_checkpoint
+    from scflow.config import get_preset
+    from scflow.errors import CheckpointError
+    from scflow.model.scflow import SCFlow
+    from scflow.train import init_weights_from, train
+
+    train(_opts(dataset_root, tmp_path / "src", steps=2))
+    src, cfg, _ = load_checkpoint(tmp_path / "src" / "last", "cpu")
+    pnp_cfg = dataclasses.replace(cfg, pose="pnp", lookup="free", iters=5)
+    pnp = SCFlow(pnp_cfg)
+    init_weights_from(pnp, str(tmp_path / "src" / "last"), pnp_cfg)
+    for k, v in pnp.state_dict().items():
+        assert torch.equal(v, src.state_dict()[k]), k
+    # a regressor starting from a PnP checkpoint keeps its identity-initialised pose head
+    train(_opts(dataset_root, tmp_path / "pnp", steps=2, model_overrides={"pose": "pnp"}))
+    torch.manual_seed(5)
+    reg = SCFlow(cfg)
+    head0 = {k: v.clone() for k, v in reg.pose_head.state_dict().items()}
+    init_weights_from(reg, str(tmp_path / "pnp" / "last"), cfg)
+    p_src, _, _ = load_checkpoint(tmp_path / "pnp" / "last", "cpu")
+    assert torch.equal(reg.fnet.state_dict()["stem.0.weight"], p_src.fnet.state_dict()["stem.0.weight"])
+    assert all(torch.equal(v, head0[k]) for k, v in reg.pose_head.state_dict().items())
+    wide = dataclasses.replace(get_preset("tiny")[0], feat_dim=40, object_ids=cfg.object_ids)
+    with pytest.raises(CheckpointError, match="feat_dim"):
+        init_weights_from(SCFlow(wide), str(tmp_path / "src" / "last"), wide)

@@ -69,6 +69,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--visib-bins", default="0,0.2,0.4,0.6,0.8,1", help="visible-fraction bin edges (occlusion study)")
     p.add_argument("--crop-size", type=int, default=None, help="override the preset's crop size (all variants)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers for training")
+    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                   help="start every variant from these weights (same architecture; the pose head is kept "
+                        "only where both have one), as the authors start from RAFT FlyingThings weights")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     argv = list(sys.argv[1:] if argv is None else argv)
     a = p.parse_args(argv)
@@ -179,7 +182,7 @@ def train_variant(args, st: Stages, name: str) -> dict:
                         model_overrides=variant_overrides(args, name), steps=args.steps,
                         batch_size=args.batch_size, resume=True, seed=args.seed, checkpoint_every=args.eval_every,
                         snapshots=True, workers=args.workers, split=args.train_split, device=args.device,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, init_from=args.init_from)
     res = train(opts)
     return st.finish(marker, f"train/{name}", {"step": res.step, "last_loss": res.last_loss,
                                                "checkpoint": str(res.checkpoint), "train_seconds": res.seconds}, t0)
@@ -294,7 +297,7 @@ def snapshot_steps(run_dir: Path, every: int, final: int) -> list[int]:
 def settings(args) -> dict:
     return {k: getattr(args, k) for k in ("dataset", "train_split", "test_split", "config", "steps", "batch_size",
                                           "seed", "init", "eval_every", "max_test_targets", "noise_scales",
-                                          "iters", "free_iters", "shape_iters", "visib_bins", "crop_size")}
+                                          "iters", "free_iters", "shape_iters", "visib_bins", "crop_size", "init_from")}
 
 
 def check_settings(st: Stages, args) -> None:

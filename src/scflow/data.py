@@ -253,13 +253,23 @@ class StepSampler(torch.utils.data.Sampler):
         return (self.end - self.start) * self.B if self.end is not None else 2**62
 
 
+def _worker_ignores_signals(_worker_id: int) -> None:
+    """DataLoader workers leave SIGINT/SIGTERM to the main process: Ctrl-C or a SIGTERM to the whole
+    process group must reach the training loop as an interrupt (clean message, resumable checkpoint),
+    not kill a worker first and surface as a DataLoader RuntimeError traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def make_loader(dataset: CropDataset, batch_size: int, start_step: int, end_step: int, workers: int = 0,
                 rank: int = 0, world_size: int = 1) -> torch.utils.data.DataLoader:
     """DataLoader yielding one batch per step; order is fixed by the sampler whatever the worker count."""
     sampler = StepSampler(batch_size, start_step, end_step, rank, world_size)
     kw = {}
     if workers > 0:
-        kw = {"prefetch_factor": 4, "persistent_workers": False}
+        kw = {"prefetch_factor": 4, "persistent_workers": False, "worker_init_fn": _worker_ignores_signals}
     return torch.utils.data.DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
                                        drop_last=True, **kw)
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from scflow.errors import InputError, TrainingError  # TrainingError lives in errors; still importable here
+from scflow.errors import CheckpointError, InputError, TrainingError  # TrainingError lives in errors; still importable here
 
 METRIC_FIELDS = ["step", "loss", "lr", "add_mm", "add0_mm", "steps_per_s", "elapsed_s"]
 
@@ -52,7 +52,9 @@ class TrainOptions:
     stop_after: int | None = None         # leave after this many steps of the schedule (tests, time slots)
     overrides: dict = field(default_factory=dict)  # TrainConfig field overrides
     model_overrides: dict = field(default_factory=dict)  # ModelConfig field overrides (lookup, pose, ...)
-    init_from: str | None = None          # start from these weights (fine-tuning); a new schedule and optimiser
+    init_from: str | None = None          # start from these weights (fine-tuning); a new schedule and optimiser.
+    # The checkpoint may be another ablation variant of the same architecture (lookup / pose / iterations
+    # may differ): a pose head missing on either side is skipped, as the authors start from RAFT weights.
     novel_objects: bool = False           # mark the (class-agnostic) checkpoint for objects it never saw
 
 
@@ -240,6 +242,35 @@ class MetricsLog:
             self.tb.close()
 
 
+# Fields that do not change the weights' shapes or meaning: an ablation variant may start from another's.
+_VARIANT_FIELDS = {"name", "lookup", "pose", "iters", "pnp_reproj_px", "pnp_iters", "pnp_max_points",
+                   "pnp_min_points"}
+
+
+def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
+    """Copy the weights of checkpoint `path` into `model` (built from mcfg) for --init-from.
+
+    The architectures must agree on every ModelConfig field but the variant switches (_VARIANT_FIELDS);
+    the pose head is copied when both have one, and left at its identity initialisation when only the
+    model has one (a PnP checkpoint as the start of a regressor run). Raises CheckpointError otherwise."""
+    from scflow import checkpoint as ckpt
+    from scflow.config import config_to_dict
+
+    net, src_cfg, _ = ckpt.load_checkpoint(path, "cpu")
+    a, b = config_to_dict(src_cfg)["model"], config_to_dict(mcfg)["model"]
+    same = set(_VARIANT_FIELDS) | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
+    diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
+    if diff:
+        raise CheckpointError(str(path), f"--init-from: architecture differs from the requested one in "
+                                         f"{', '.join(diff)}")
+    src = {k: v for k, v in net.state_dict().items()
+           if not (k.startswith("pose_head.") and model.pose_head is None)}
+    missing, unexpected = model.load_state_dict(src, strict=False)
+    bad = [k for k in list(missing) + list(unexpected) if not k.startswith("pose_head.")]
+    if bad or unexpected:
+        raise CheckpointError(str(path), f"--init-from: weights do not fit ({(bad or list(unexpected))[:3]})")
+
+
 # ------------------------------------------------------------------------------------------ the loop
 def train(opts: TrainOptions) -> TrainResult:
     """Run (or resume) training as described by `opts`; returns where it stopped."""
@@ -287,8 +318,7 @@ def train(opts: TrainOptions) -> TrainResult:
     scaler = torch.amp.GradScaler("cuda", enabled=dist.device.type == "cuda" and opts.amp and tc.amp != "bf16")
     start = 0
     if opts.init_from and not resuming:
-        net, _, _ = ckpt.load_checkpoint(opts.init_from, "cpu", expected_config=mcfg)
-        model.load_state_dict(net.state_dict())
+        init_weights_from(model, opts.init_from, mcfg)
     if resuming:
         net, _, meta = ckpt.load_checkpoint(stem, "cpu", expected_config=mcfg)
         model.load_state_dict(net.state_dict())
