@@ -93,12 +93,14 @@ class PFAOnce(nn.Module):
         super().__init__()
         self.net, self.cfg = net, net.cfg
 
-    def forward(self, real, render, depth0, K, T0, obj_index, iters=None):
-        o = self.net(real, render, depth0, K, T0, obj_index, iters=iters, run_pnp=False)
+    def forward(self, real, render, depth0, K, T0, obj_index, iters=None, return_flows=True):
+        # the free lookup accumulates its full-resolution flow, so "last" costs what True does
+        o = self.net(real, render, depth0, K, T0, obj_index, iters=iters, run_pnp=False,
+                     return_flows=return_flows)
         X = depth_to_object_points(depth0.float(), K.float(), T0.float())
         masks = o.get("masks") or [None]
         T = pnp_step(self.net, o["flows"][-1], masks[-1], X, depth0 > 0, K.float(), T0.float())
-        o["poses"] = [T] * len(o["flows"])
+        o["poses"] = [T] * (self.cfg.iters if iters is None else int(iters))
         return o
 
 
