@@ -111,6 +111,13 @@ def test_results_json_structure_and_consistency(run_dir):
     # its results, differ from free+pnp's after the same steps on the same data
     it1 = {n: res["variants"][n]["iterations"]["1"]["auc_add"] for n in ("pfa", "shape_pnp")}
     assert it1["pfa"] != pytest.approx(it1["shape_pnp"], abs=1e-9)
+    # the unrefined initial poses: one row per level, noisier levels worse, the main level = x1
+    ini = res["initial"]
+    assert sorted(ini["levels"], key=float) == SCALES and ini["main"]["n_targets"] == n_inst
+    assert ini["levels"]["1"] == ini["main"]
+    assert ini["levels"][SCALES[0]]["auc_add"] > ini["levels"][SCALES[-1]]["auc_add"]
+    report = (run_dir / "report.md").read_text()
+    assert "| initial poses (no refinement) |" in report
 
 
 def test_init_csvs_written_first(run_dir):

@@ -181,6 +181,10 @@ def markdown(res: dict, made: dict) -> str:
         L.append(f"| {d.get('label', n)} | {d.get('lookup', '-')} | {d.get('pose', '-')} | {d.get('table_iters', '-')} | "
                  f"{pct(t.get('add_0.05d'))} | {pct(t.get('add_0.1d'))} | {pct(t.get('ar'))} | "
                  f"{pct(pp.get('add_0.05d'))} | {pct(pp.get('add_0.1d'))} |")
+    ini = res.get("initial") or {}
+    if ini.get("main"):
+        L.append(f"| initial poses (no refinement) | - | - | 0 | {pct(ini['main'].get('add_0.05d'))} | "
+                 f"{pct(ini['main'].get('add_0.1d'))} | - | - | - |")
     names = [n for n in PLOTTED if n in v]
 
     def section(title, key, fig, head, rows):
@@ -193,8 +197,10 @@ def markdown(res: dict, made: dict) -> str:
         L.extend(rows)
 
     lv = sorted({k for n in names for k in v[n].get("robustness", {})}, key=float)
-    section("Robustness to initial noise (Fig. 7a)", "robustness", "", ["noise scale"] + [_label(v, n) for n in names],
-            [f"| x{k} | " + " | ".join(pct(_get(v, n, "robustness", k, "add_0.1d")) for n in names) + " |" for k in lv])
+    section("Robustness to initial noise (Fig. 7a)", "robustness", "",
+            ["noise scale", "initial poses"] + [_label(v, n) for n in names],
+            [f"| x{k} | {pct(_get(ini, 'levels', k, 'add_0.1d'))} | " + " | ".join(pct(_get(v, n, "robustness", k, "add_0.1d"))
+                                                               for n in names) + " |" for k in lv])
     its = sorted({k for n in names for k in v[n].get("iterations", {})}, key=int)
     section("Test iterations (Fig. 7b)", "iterations", "", ["iterations"] + [_label(v, n) for n in names],
             [f"| {k} | " + " | ".join(pct(_get(v, n, "iterations", k, "add_0.1d")) for n in names) + " |" for k in its])

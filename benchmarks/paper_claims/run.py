@@ -288,6 +288,21 @@ def eval_at(args, st: Stages, ev: Evaluator, name: str, tag: str, ckpt: Path, cs
     return st.finish(path, f"eval/{name}/{tag}", ev.add_only(ev.at_iteration(ests, summary, k)), t0)
 
 
+def eval_initial(st: Stages, ev: Evaluator, inits: dict) -> dict:
+    """ADD(-S) accuracy of the unrefined initial poses of every level: the floor every variant must beat."""
+    from scflow.bop.results import read_results_csv
+
+    path = st.path("evals", "initial.json")
+    done = st.done(path)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    levels = {lv[1:]: csv for lv, csv in inits["csv"].items() if lv != "main"}
+    data = {"main": ev.add_only(read_results_csv(inits["csv"]["main"])),
+            "levels": {lv: ev.add_only(read_results_csv(csv)) for lv, csv in levels.items()}}
+    return st.finish(path, "eval/initial", data, t0)
+
+
 def snapshot_steps(run_dir: Path, every: int, final: int) -> list[int]:
     steps = sorted(int(p.stem.split("_")[1]) for p in run_dir.glob("step_*.json"))
     return [s for s in steps if s % every == 0 or s == final]
@@ -349,6 +364,9 @@ def collect(args, st: Stages, wall: dict, complete: bool) -> dict:
     inits = st.done(st.path("inits", "inits.json")) or {}
     if "seconds" in inits:
         wall["inits"] = inits["seconds"]
+    initial = st.done(st.path("evals", "initial.json")) or {}
+    if "seconds" in initial:
+        wall["eval/initial"] = initial.pop("seconds")
     return {
         "schema": SCHEMA, "status": "complete" if complete else "partial",
         "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/paper_claims/run.py", *args.argv]),
@@ -357,7 +375,8 @@ def collect(args, st: Stages, wall: dict, complete: bool) -> dict:
                      "crop_size": args.crop_size or mcfg.crop_size, "train_iters": mcfg.iters,
                      "batch_size": args.batch_size or tcfg.batch_size, "noise": PAPER_NOISE,
                      "n_test_instances": inits.get("n_instances"), "init_source": inits.get("source")},
-        "paper": PAPER, "variants": variants, "timings": wall, "total_seconds": sum(wall.values()),
+        "paper": PAPER, "variants": variants, "initial": initial,
+        "timings": wall, "total_seconds": sum(wall.values()),
     }
 
 
@@ -376,6 +395,7 @@ def run(args) -> dict:
     device = resolve_device(args.device)
     inits = make_inits(args, st, split)
     ev = Evaluator(args, split, inits["targets"], device)
+    eval_initial(st, ev, inits)
     for name in args.variants:
         tr = train_variant(args, st, name)
         eval_main(args, st, ev, name, inits, tr)
