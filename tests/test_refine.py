@@ -115,6 +115,31 @@ def test_chunking_does_not_change_results(ckpt):
     assert torch.allclose(a.confidence, b.confidence, atol=1e-4)
 
 
+def test_compiled_update_block_gives_the_eager_poses(ckpt):
+    """Refiner(compile=True): the same poses and confidences as eager, the model's weights untouched."""
+    imgs = images()
+    eager = make_refiner(ckpt, iters=2).refine(imgs, K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
+    ref = make_refiner(ckpt, iters=2, compile=True)
+    keys = sorted(ref.model.state_dict())
+    comp = ref.refine(imgs, K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
+    assert ref._compiled, "torch.compile fell back to eager on this machine"
+    assert sorted(ref.model.state_dict()) == keys
+    assert torch.allclose(eager.poses, comp.poses, atol=1e-4)
+    assert torch.allclose(eager.confidence, comp.confidence, atol=1e-4)
+
+
+def test_compile_failure_falls_back_to_eager_with_a_warning(ckpt, monkeypatch):
+    imgs = images()
+    eager = make_refiner(ckpt, iters=2).refine(imgs, K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: (lambda *a, **k: (_ for _ in ()).throw(
+        RuntimeError("no C++ compiler found"))))
+    ref = make_refiner(ckpt, iters=2, compile=True)
+    with pytest.warns(RuntimeWarning, match="torch.compile is not usable here.*no C\\+\\+ compiler"):
+        res = ref.refine(imgs, K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
+    assert not ref._compiled and "forward" not in vars(ref.model.update)
+    assert torch.allclose(eager.poses, res.poses, atol=1e-6)
+
+
 def test_unusable_inputs_pass_through(ckpt):
     bad = np.stack([pose(0.0, (0, 0, -500)),        # behind the camera
                     pose(0.0, (1e5, 0, 1000)),      # far outside the image

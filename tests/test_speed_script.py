@@ -112,8 +112,9 @@ def test_refine_cli_has_precision_and_channels_last():
 
     p = argparse.ArgumentParser()
     cmd.add_arguments(p)
-    a = p.parse_args(["DS", "--init", "a.csv", "--out", "b.csv", "--precision", "bf16", "--channels-last"])
-    assert a.precision == "bf16" and a.channels_last is True
+    a = p.parse_args(["DS", "--init", "a.csv", "--out", "b.csv", "--precision", "bf16", "--channels-last",
+                      "--compile"])
+    assert a.precision == "bf16" and a.channels_last is True and a.compile is True
     assert p.parse_args(["DS", "--init", "a.csv", "--out", "b.csv"]).precision == "fp32"
 
 

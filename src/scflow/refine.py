@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from scflow.errors import CheckpointError, InputError
+from scflow.errors import CheckpointError, InputError, ScflowError
 
 # Below this many pixels of the projected box inside the image a crop holds no usable evidence.
 MIN_VISIBLE_AREA_PX = 100.0
@@ -190,18 +190,29 @@ class Refiner:
     network call (on CUDA an out-of-memory chunk is split in halves and retried). precision: "fp32",
     "bf16" (CPU with AMX/AVX512-BF16, or CUDA) or "fp16" (CUDA only) autocast of the network (pose
     geometry stays float32); channels_last: NHWC convolutions (often faster on CPU with oneDNN).
+    compile: torch.compile the recurrent update block, the part run `iters` times (1.4x / 1.8x on the
+    cpu / paper network forward at batch 8 on a 2-core CPU, benchmarks/results/speed.md; the first call of
+    each new batch shape pays a compile of seconds). Needs a C++ toolchain on CPU (Triton on CUDA): if
+    compiling fails the Refiner warns once and stays eager.
     """
 
     def __init__(self, model, model_cfg, meta, meshes: Mapping | str | os.PathLike, device="auto",
                  renderer=None, iters: int | None = None, cycles: int = 1, batch_size: int = 16,
                  memory_budget_mb: float | None = None, crop_scale: float = 1.1, n_points: int = 1000,
-                 name: str = "checkpoint", precision: str = "fp32", channels_last: bool = False):
+                 name: str = "checkpoint", precision: str = "fp32", channels_last: bool = False,
+                 compile: bool = False):
         self.device = resolve_device(device)
         self.precision = check_precision(precision, self.device)
         self.channels_last = bool(channels_last)
         self.model = model.to(self.device).eval()
         if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
+        # The update block's forward is compiled in place (its parameters and state_dict stay as they are).
+        self._compiled = False
+        if compile:
+            upd = self.model.update
+            upd.forward = torch.compile(upd.forward)
+            self._compiled = True
         self.cfg = model_cfg
         self.meta = meta
         self.name = name
@@ -418,8 +429,7 @@ class Refiner:
                 rgb = rgb.contiguous(memory_format=torch.channels_last)
             _sync(dev)
             t2 = time.perf_counter()
-            with torch.inference_mode(), autocast(dev, self.precision):
-                o = self.model(real, rgb, depth, ct.K_crop, T, oidx, iters=iters, return_flows="last")
+            o = self._network(real, rgb, depth, ct.K_crop, T, oidx, iters)
             poses = [p.float() for p in o["poses"]][-iters:]
             # A diverged item (non-finite pose) keeps the cycle's start pose, with confidence 0.
             bad = ~torch.isfinite(poses[-1]).flatten(1).all(1)
@@ -435,6 +445,27 @@ class Refiner:
             per_iter += [p.detach().double().cpu() for p in poses]
             T = poses[-1].detach().float()
         return per_iter[-1], per_iter, conf
+
+    def _network(self, real, rgb, depth, K, T, oidx, iters):
+        """The model call; a compiled update block that cannot be built here falls back to eager once."""
+        dev = real.device
+        try:
+            with torch.inference_mode(), autocast(dev, self.precision):
+                return self.model(real, rgb, depth, K, T, oidx, iters=iters, return_flows="last")
+        except ScflowError:
+            raise
+        except Exception as err:  # noqa: BLE001 - inductor/toolchain errors have no common type
+            if not self._compiled:
+                raise
+            import warnings
+
+            first = (str(err).splitlines() or [""])[0][:160]
+            warnings.warn(f"torch.compile is not usable here ({type(err).__name__}: {first}); refining eagerly",
+                          RuntimeWarning, stacklevel=3)
+            del self.model.update.forward  # back to the class's eager forward
+            self._compiled = False
+            with torch.inference_mode(), autocast(dev, self.precision):
+                return self.model(real, rgb, depth, K, T, oidx, iters=iters, return_flows="last")
 
 
 def _orthonormalize(T: Tensor) -> Tensor:

@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="network precision: fp32 (default), bf16 (CPUs with AMX/AVX512-BF16, or CUDA), "
                    "fp16 (CUDA only); pose geometry stays float32")
     p.add_argument("--channels-last", action="store_true", help="NHWC convolutions (often faster on CPU)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the recurrent update block (faster after a compile of seconds per batch "
+                        "shape; falls back to eager with a warning where no compiler toolchain is available)")
     p.add_argument("--models", default=None, metavar="DIR", help="models folder (default DATASET_DIR/models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--shard", default=None, metavar="I/N|auto",
@@ -120,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
                                           cycles=args.cycles, batch_size=args.batch_size,
                                           memory_budget_mb=args.memory_mb,
                                           precision=getattr(args, "precision", "fp32"),
-                                          channels_last=getattr(args, "channels_last", False))
+                                          channels_last=getattr(args, "channels_last", False),
+                                          compile=getattr(args, "compile", False))
         mine = [estimates[r] for r in rows] if spec is not None else estimates
         refined, summary = refine_estimates(refiner, split, mine, progress=not args.no_progress,
                                             where=str(init), warn=sh.shard_warn(rows) if spec else None)
