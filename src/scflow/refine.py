@@ -190,9 +190,9 @@ class Refiner:
     network call (on CUDA an out-of-memory chunk is split in halves and retried). precision: "fp32",
     "bf16" (CPU with AMX/AVX512-BF16, or CUDA) or "fp16" (CUDA only) autocast of the network (pose
     geometry stays float32); channels_last: NHWC convolutions (often faster on CPU with oneDNN).
-    compile: torch.compile the recurrent update block, the part run `iters` times (1.4x / 1.8x on the
-    cpu / paper network forward at batch 8 on a 2-core CPU, benchmarks/results/speed.md; the first call of
-    each new batch shape pays a compile of seconds). Needs a C++ toolchain on CPU (Triton on CUDA): if
+    compile: torch.compile the recurrent update block, the part run `iters` times (end to end 1.13-1.26x
+    on the cpu preset on a 2-core CPU, benchmarks/results/speed_compile.md; the first call of each new
+    batch shape pays a compile of seconds). Needs a C++ toolchain on CPU (Triton on CUDA): if
     compiling fails the Refiner warns once and stays eager.
     """
 
@@ -448,10 +448,12 @@ class Refiner:
 
     def _network(self, real, rgb, depth, K, T, oidx, iters):
         """The model call; a compiled update block that cannot be built here falls back to eager once."""
-        dev = real.device
-        try:
-            with torch.inference_mode(), autocast(dev, self.precision):
+        def call():
+            with torch.inference_mode(), autocast(real.device, self.precision):
                 return self.model(real, rgb, depth, K, T, oidx, iters=iters, return_flows="last")
+
+        try:
+            return call()
         except ScflowError:
             raise
         except Exception as err:  # noqa: BLE001 - inductor/toolchain errors have no common type
@@ -464,8 +466,7 @@ class Refiner:
                           RuntimeWarning, stacklevel=3)
             del self.model.update.forward  # back to the class's eager forward
             self._compiled = False
-            with torch.inference_mode(), autocast(dev, self.precision):
-                return self.model(real, rgb, depth, K, T, oidx, iters=iters, return_flows="last")
+            return call()
 
 
 def _orthonormalize(T: Tensor) -> Tensor:

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import torch
 
-from scflow.errors import CheckpointError, InputError, TrainingError  # TrainingError lives in errors; still importable here
+# TrainingError lives in errors; still importable from here
+from scflow.errors import CheckpointError, InputError, TrainingError
 
 METRIC_FIELDS = ["step", "loss", "lr", "add_mm", "add0_mm", "steps_per_s", "elapsed_s"]
 
@@ -267,8 +268,8 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
            if not (k.startswith("pose_head.") and model.pose_head is None)}
     missing, unexpected = model.load_state_dict(src, strict=False)
     bad = [k for k in list(missing) + list(unexpected) if not k.startswith("pose_head.")]
-    if bad or unexpected:
-        raise CheckpointError(str(path), f"--init-from: weights do not fit ({(bad or list(unexpected))[:3]})")
+    if bad:
+        raise CheckpointError(str(path), f"--init-from: weights do not fit ({bad[:3]})")
 
 
 # ------------------------------------------------------------------------------------------ the loop

@@ -112,6 +112,8 @@ class SCFlow(nn.Module):
         cfg = self.cfg
         iters = cfg.iters if iters is None else int(iters)
         self._check(real, render, depth0, K, T0, obj_index)
+        if return_flows not in (True, False, "last"):
+            raise InputError("SCFlow.forward return_flows", f"must be True, False or 'last', got {return_flows!r}")
         B, S = real.shape[0], cfg.crop_size
         if run_pnp is None:
             run_pnp = not self.training or cfg.lookup == "shape"
@@ -135,8 +137,6 @@ class SCFlow(nn.Module):
             X = depth_to_object_points(depth0.to(real.dtype), K, T)
         hs = S // 8
         Xc, vc, uvc = cell_centre_points(X, fg)
-        if return_flows not in (True, False, "last"):
-            raise InputError("SCFlow.forward return_flows", f"must be True, False or 'last', got {return_flows!r}")
         only_last = return_flows == "last" and shape_lookup and not use_pnp
 
         def full_at(k: int) -> bool:  # full-resolution flow (and mask) wanted at iteration k

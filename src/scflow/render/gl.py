@@ -2,10 +2,11 @@
 
 One render() call draws its B items into B viewports stacked in one tall float32 framebuffer with one
 render target (rgb + linear camera z) or two (plus model xyz, when asked) and reads each target back once.
-The pipeline never asks for xyz (it back-projects depth): one target is ~1.5x faster on llvmpipe. The projection comes
-straight from K without a y flip, so GL window row r is image row r and window x = u + 0.5 (pixel centres
-at integer u, v); outward faces are then wound clockwise in window space. Back faces are culled only
-for closed meshes (open meshes show their insides).
+The pipeline never asks for xyz (it back-projects depth); one target is 1.1-1.4x faster on llvmpipe
+(benchmarks/results/render_speed.md). The projection comes straight from K without a y flip, so GL
+window row r is image row r and window x = u + 0.5 (pixel centres at integer u, v); outward faces are
+then wound clockwise in window space. Back faces are culled only for closed meshes (open meshes show
+their insides).
 
 Fork safety: no GL context exists until the first render(), so a renderer can be built in a parent
 process and used in forked DataLoader workers, as long as the parent itself never rendered.
