@@ -13,7 +13,7 @@ from scflow.errors import CheckpointError, InputError
 
 _CHOICES = {
     "lookup": ("shape", "free"),
-    "pose": ("regressor", "pnp"),
+    "pose": ("regressor", "pnp", "gn"),
     "upsample": ("bilinear", "convex"),
     "feature_norm": ("instance", "batch", "group", "none"),
     "context_norm": ("batch", "instance", "group", "none"),
@@ -40,7 +40,8 @@ class ModelConfig:
     flow_head_dim: int = 256
     iters: int = 8                        # N, train and test
     lookup: str = "shape"                 # "shape": pose-induced flow (SCFlow); "free": own flow (RAFT/PFA)
-    pose: str = "regressor"               # "regressor" (SCFlow) or "pnp" (RANSAC-PnP on the flow, PFA-style)
+    pose: str = "regressor"               # "regressor" (SCFlow), "pnp" (RANSAC-PnP on the flow, PFA-style) or
+                                          # "gn" (ours: differentiable Gauss-Newton on the flow, model/gauss_newton.py)
     class_agnostic: bool = True           # False: one output slot per object id (authors), gathered per sample
     object_ids: tuple = ()                # object ids of the slots (and the ids a checkpoint was trained on)
     upsample: str = "bilinear"            # authors' SCFlow: bilinear x8; RAFT: "convex"
@@ -56,6 +57,8 @@ class ModelConfig:
     pnp_iters: int = 100
     pnp_max_points: int = 1000
     pnp_min_points: int = 6
+    gn_steps: int = 3                     # pose="gn": Gauss-Newton steps per GRU iteration
+    gn_huber_px: float = 4.0              # pose="gn": Huber threshold of the reprojection residual (px)
 
     def __post_init__(self) -> None:
         for k in ("enc_widths", "motion_dims", "pose_fc_dims", "object_ids"):

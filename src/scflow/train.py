@@ -372,7 +372,7 @@ def train(opts: TrainOptions) -> TrainResult:
             if os.environ.get("SCFLOW_LOG_SAMPLES"):  # debugging/tests: which sample indices each rank drew
                 _log_samples(os.environ["SCFLOW_LOG_SAMPLES"], dist.rank, step, batch["k"].tolist())
             out, _, depth0, b = forward_batch(model, batch, renderer, objects, mcfg, dist.device, autocast_ctx)
-            loss, parts = compute_loss(out, b, depth0, tc, pose_loss=mcfg.pose == "regressor")
+            loss, parts = compute_loss(out, b, depth0, tc, pose_loss=mcfg.pose in ("regressor", "gn"))
             bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=dist.device)
             if dist.world > 1:
                 torch.distributed.all_reduce(bad)

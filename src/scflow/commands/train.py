@@ -45,8 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start from these weights (same model config) with a fresh optimiser and schedule")
     p.add_argument("--lookup", choices=("shape", "free"), default=None,
                    help="correlation lookup: shape (SCFlow) or free (RAFT/PFA)")
-    p.add_argument("--pose", choices=("regressor", "pnp"), default=None,
-                   help="pose from the regressor head (SCFlow) or RANSAC-PnP on the flow (PFA)")
+    p.add_argument("--pose", choices=("regressor", "pnp", "gn"), default=None,
+                   help="pose from the regressor head (SCFlow), RANSAC-PnP on the flow (PFA) or the "
+                        "differentiable Gauss-Newton layer on the flow (ours, model/gauss_newton.py)")
     p.add_argument("--novel-objects", action="store_true",
                    help="mark the class-agnostic checkpoint for objects it was not trained on (refine accepts any id)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (CPU with AMX, or GPU)")

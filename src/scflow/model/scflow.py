@@ -15,6 +15,7 @@ from scflow.geometry import (apply_pose_update, depth_to_object_points, pixel_gr
                              transform_points)
 from scflow.model.corr import CorrBlock
 from scflow.model.encoder import BasicEncoder
+from scflow.model.gauss_newton import cell_correspondences, gauss_newton_pose
 from scflow.model.pnp import PnPParams, pnp_poses
 from scflow.model.pose_head import PoseHead
 from scflow.model.update import UpdateBlock, upsample_bilinear, upsample_convex
@@ -104,7 +105,8 @@ class SCFlow(nn.Module):
         at eval and, for lookup="shape", also in training, where the PnP pose only sets the next lookup
         centre (its pose-induced flow), exactly as at test time. Free lookup + PnP (PFA) trains without
         PnP; `poses` is then empty. Either way the PnP variants train on flow (+ mask) losses only: their
-        poses carry no gradient. return_flows=False skips the full-resolution flows and masks (both lists
+        poses carry no gradient. pose="gn" solves each iteration's pose from the 1/8 flow and the mask
+        (model/gauss_newton.py), differentiably: it trains on all losses like the regressor. return_flows=False skips the full-resolution flows and masks (both lists
         empty): faster inference; "last" computes them for the final iteration only (lists of length 1;
         what the Refiner's confidence needs). "last" saves work with the shape lookup only: the free
         lookup accumulates its full-resolution flow over the iterations.
@@ -120,7 +122,7 @@ class SCFlow(nn.Module):
         use_pnp = cfg.pose == "pnp" and bool(run_pnp)
         # Shape-constraint lookup needs a pose at every iteration; without PnP (run_pnp=False) the PnP
         # variants have none and look up along their own flow, as RAFT/PFA train.
-        shape_lookup = cfg.lookup == "shape" and (cfg.pose == "regressor" or use_pnp)
+        shape_lookup = cfg.lookup == "shape" and (cfg.pose in ("regressor", "gn") or use_pnp)
 
         # 1. Features of both crops with one encoder call; context from the render only.
         f_render, f_real = self.fnet(torch.cat([render, real], 0)).chunk(2, 0)
@@ -176,6 +178,18 @@ class SCFlow(nn.Module):
                 rot6d, d = self.pose_head(h, resid, m, obj_index)
                 with _fp32_geometry(real):
                     T = apply_pose_update(T.detach(), rot6d.float(), d.float(), detach_z=cfg.detach_z)
+            elif cfg.pose == "gn":
+                # The pose whose pose-induced flow best matches the network's flow (model/gauss_newton.py);
+                # the pose loss reaches the flow and the visibility weights through the solve (with detached
+                # weights the GN pose followed bad flow: held-out ADD +16% instead of -0.3% after 300 tiny steps).
+                with _fp32_geometry(real):
+                    Xg, coeff, target = cell_correspondences(Xc.float(), vc.float(), uvc.float(), flow.float())
+                    w = coeff.sum(2)
+                    if mask_low is not None:
+                        w = w * mask_low.float().reshape(B, -1)
+                    T = gauss_newton_pose(T.detach().float(), Xg, target, w, K.float(), steps=cfg.gn_steps,
+                                          huber_px=cfg.gn_huber_px, min_points=cfg.pnp_min_points,
+                                          coeff=coeff).to(real.dtype)
             elif use_pnp:
                 sel = fg
                 if masks:  # prefer pixels the mask head calls visible, if enough of them
