@@ -106,8 +106,8 @@ class SCFlow(nn.Module):
         centre (its pose-induced flow), exactly as at test time. Free lookup + PnP (PFA) trains without
         PnP; `poses` is then empty. Either way the PnP variants train on flow (+ mask) losses only: their
         poses carry no gradient. pose="gn" solves each iteration's pose from the 1/8 flow and the mask
-        (model/gauss_newton.py), differentiably: it trains on all losses like the regressor. return_flows=False skips the full-resolution flows and masks (both lists
-        empty): faster inference; "last" computes them for the final iteration only (lists of length 1;
+        (model/gauss_newton.py), differentiably: it trains on all losses like the regressor.
+        return_flows=False skips the full-resolution flows and masks (both lists empty): faster inference; "last" computes them for the final iteration only (lists of length 1;
         what the Refiner's confidence needs). "last" saves work with the shape lookup only: the free
         lookup accumulates its full-resolution flow over the iterations.
         """
