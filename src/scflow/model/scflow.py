@@ -107,9 +107,10 @@ class SCFlow(nn.Module):
         PnP; `poses` is then empty. Either way the PnP variants train on flow (+ mask) losses only: their
         poses carry no gradient. pose="gn" solves each iteration's pose from the 1/8 flow and the mask
         (model/gauss_newton.py), differentiably: it trains on all losses like the regressor.
-        return_flows=False skips the full-resolution flows and masks (both lists empty): faster inference; "last" computes them for the final iteration only (lists of length 1;
-        what the Refiner's confidence needs). "last" saves work with the shape lookup only: the free
-        lookup accumulates its full-resolution flow over the iterations.
+        return_flows=False skips the full-resolution flows and masks (both lists empty): faster inference;
+        "last" computes them for the final iteration only (lists of length 1; what the Refiner's confidence
+        needs). "last" saves work with the shape lookup only: the free lookup accumulates its
+        full-resolution flow over the iterations.
         """
         cfg = self.cfg
         iters = cfg.iters if iters is None else int(iters)
