@@ -479,7 +479,8 @@ def main(argv=None) -> int:
     res = {"schema": SCHEMA, "meta": meta,
            "settings": {k: getattr(a, k) for k in ("presets", "methods", "batches", "repeats", "warmup", "quick",
                                                    "max_s", "memory_budget_mb", "memory_instances")},
-           "results": bench.rows, "ratios": speed_report.ratios(bench.rows), "ablations": ablations,
+           "results": bench.rows, "ratios": speed_report.ratios(bench.rows),
+           "structural_ratios": speed_report.structural_ratios(bench.rows), "ablations": ablations,
            "memory": memory, "skipped": budget.skipped}
     res["targets"] = speed_report.targets(res)
     out = Path(a.out)

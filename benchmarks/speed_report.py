@@ -35,6 +35,32 @@ def ratios(rows: list[dict]) -> list[dict]:
     return out
 
 
+SHARED_STAGES = ("crop", "render", "fnet", "cnet", "correlation", "geometry")  # same work in SCFlow and PFA
+LOOP_STAGES = ("lookup", "update", "upsample", "pose_head", "pose_flow")
+
+
+def structural_ratios(rows: list[dict]) -> list[dict]:
+    """What the method's structure alone allows: SCFlow's shared stages and iteration count, but each
+    iteration as costly as one of PFA's and no pose head, over PFA's profiled total. A measured ratio near
+    this bound means SCFlow's own iterations are not the problem; a bound above the target means the
+    target cannot be met on this machine without making the stages both methods share faster."""
+    out = []
+    for r in rows:
+        p = _find(rows, r["preset"], "pfa", r["batch"]) if r["method"] == "scflow" else None
+        if p is None:
+            continue
+        ps, qs = r["stages_ms_per_object"], p["stages_ms_per_object"]
+        shared = sum(ps.get(k, 0.0) for k in SHARED_STAGES)
+        pfa_iter = sum(qs.get(k, 0.0) for k in LOOP_STAGES) / p["iters"]
+        pfa_total = sum(qs.values())
+        out.append({"preset": r["preset"], "batch": r["batch"], "shared_ms": shared, "pfa_iteration_ms": pfa_iter,
+                    "scflow_iteration_ms": sum(ps.get(k, 0.0) for k in LOOP_STAGES) / r["iters"],
+                    "pnp_ms": qs.get("pnp", 0.0), "pfa_profiled_ms": pfa_total,
+                    "structural_ratio": (shared + r["iters"] * pfa_iter) / pfa_total,
+                    "profiled_ratio": sum(ps.values()) / pfa_total})
+    return out
+
+
 def dominant(row: dict) -> tuple[str, float, float]:
     """(stage, ms per object, share of the profiled total) of the slowest stage of a row."""
     prof = row["stages_ms_per_object"]
@@ -127,6 +153,19 @@ def markdown(res: dict) -> str:
         for q in res["ratios"]:
             L.append(f"| {q['preset']} | {q['batch']} | {_f(q['scflow_ms_per_object'])} | "
                      f"{_f(q['pfa_ms_per_object'])} | {_f(q['ratio'], 3)} |")
+    sr = structural_ratios(res["results"])
+    if sr:
+        L += ["", "## How low SCFlow / PFA can go on this machine", "",
+              "Both methods run the same crop, render, encoders and correlation (shared). SCFlow's structural "
+              "saving is fewer iterations (8 vs 12) and no RANSAC-PnP; `structural` is the ratio SCFlow would "
+              f"reach with PFA's per-iteration cost and a free pose head (profiled times). Where it is above "
+              f"{RATIO_TARGET}, the target needs the shared stages to get faster, not SCFlow's loop.", "",
+              "| preset | batch | shared ms | SCFlow ms/iteration | PFA ms/iteration | PnP ms | structural | "
+              "profiled |", "|---|---|---|---|---|---|---|---|"]
+        for q in sr:
+            L.append(f"| {q['preset']} | {q['batch']} | {_f(q['shared_ms'])} | {_f(q['scflow_iteration_ms'])} | "
+                     f"{_f(q['pfa_iteration_ms'])} | {_f(q['pnp_ms'])} | {_f(q['structural_ratio'], 3)} | "
+                     f"{_f(q['profiled_ratio'], 3)} |")
     L += ["", "## Per stage (ms per object; per-iteration stages summed over the iterations)", "",
           "| preset | method | batch | " + " | ".join(STAGE_ORDER) + " | dominant |",
           "|---|---|---|" + "---|" * (len(STAGE_ORDER) + 1)]

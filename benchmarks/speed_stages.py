@@ -226,7 +226,10 @@ def profile_forward(model: nn.Module, inp: tuple, tm: StageTimer, iters: int | N
     """SCFlow.forward (or PFAOnce.forward) stage by stage -> final pose (B,4,4). Stages: fnet, cnet,
     correlation (all-pairs + pyramid), geometry (object coordinates), then per iteration lookup, update
     (motion encoder + GRU + flow/mask heads), upsample (full-resolution flow and mask), pose_head
-    (regressor + pose update) and pose_flow (pose-induced flows); PnP once at the end for PFA."""
+    (regressor + pose update) and pose_flow (pose-induced flows); PnP once at the end for PFA.
+    Mirrors the Refiner's call (return_flows="last"): with the shape lookup the full-resolution flow, mask
+    and pose-induced flow are made only where the model makes them (for the last iteration); the free
+    lookup accumulates its full-resolution flow every iteration."""
     net = model.net if isinstance(model, PFAOnce) else model
     cfg = net.cfg
     iters = cfg.iters if iters is None else iters
@@ -247,7 +250,8 @@ def profile_forward(model: nn.Module, inp: tuple, tm: StageTimer, iters: int | N
     coords0 = pixel_grid(hs, hs, real.device, real.dtype).permute(2, 0, 1)[None]
     pif_full, pif = real.new_zeros(B, 2, S, S), real.new_zeros(B, 2, hs, hs)
     flow, flow_full, mask_full, T = real.new_zeros(B, 2, hs, hs), pif_full, None, T0
-    for _ in range(iters):
+    only_last = cfg.lookup == "shape" and net.pose_head is not None  # as SCFlow.forward(return_flows="last")
+    for k in range(iters):
         look, look_full = (pif, pif_full) if cfg.lookup == "shape" else (flow, flow_full)
         corr_feat = tm("lookup", lambda: corr(coords0 + look))
         h, delta, mlog, up = tm("update", lambda: net.update(h, c, corr_feat, look))
@@ -257,7 +261,8 @@ def profile_forward(model: nn.Module, inp: tuple, tm: StageTimer, iters: int | N
             mf = None if mlog is None else torch.sigmoid(upsample_bilinear(mlog, scale_values=False))
             return net._upsample(look_full, delta, up), mf
 
-        flow_full, mask_full = tm("upsample", upsample)
+        if not only_last or k == iters - 1:
+            flow_full, mask_full = tm("upsample", upsample)
         if net.pose_head is not None:
             def head():
                 m = None if mlog is None else torch.sigmoid(mlog)
@@ -265,8 +270,9 @@ def profile_forward(model: nn.Module, inp: tuple, tm: StageTimer, iters: int | N
                 return apply_pose_update(T, rot6d, d, detach_z=cfg.detach_z)
 
             T = tm("pose_head", head)
+            need_full = not only_last or k + 1 == iters - 1
             pif, pif_full = tm("pose_flow", lambda: (low_res_pose_flow(Xc, vc, uvc, K, T, hs),
-                                                     pose_induced_flow(X, fg, K, T)))
+                                                     pose_induced_flow(X, fg, K, T) if need_full else pif_full))
     if net.pose_head is None:
         T = tm("pnp", lambda: pnp_step(net, flow_full, mask_full, X, fg, K, T0))
     return T

@@ -93,6 +93,21 @@ def test_verdicts_and_ratios_closed_form():
     assert t["SCFlow time / PFA time, cpu batch 1"]["status"] == "pass"
 
 
+def test_structural_ratio_closed_form():
+    """shared 10 ms; PFA: 12 iterations of 2 ms + PnP 6 -> 40 ms; SCFlow: 8 iterations of 3 ms -> 34 ms.
+    With PFA's iteration cost SCFlow would take 10 + 8*2 = 26 ms: structural 26/40, profiled 34/40."""
+    def row(method, iters, prof):
+        return {"preset": "cpu", "method": method, "batch": 8, "iters": iters, "stages_ms_per_object": prof,
+                "e2e": {"ms_per_object": sum(prof.values()), "objects_per_s": 1.0}}
+
+    rows = [row("scflow", 8, {"fnet": 6.0, "render": 4.0, "update": 16.0, "pose_head": 8.0}),
+            row("pfa", 12, {"fnet": 6.0, "render": 4.0, "update": 18.0, "lookup": 6.0, "pnp": 6.0})]
+    (q,) = REPORT.structural_ratios(rows)
+    assert q["shared_ms"] == 10.0 and q["pfa_iteration_ms"] == 2.0 and q["scflow_iteration_ms"] == 3.0
+    assert q["structural_ratio"] == pytest.approx(26.0 / 40.0) and q["profiled_ratio"] == pytest.approx(34.0 / 40.0)
+    assert REPORT.structural_ratios(rows[:1]) == []
+
+
 def test_precision_option_validation():
     from scflow.errors import InputError
     from scflow.refine import check_precision
