@@ -31,16 +31,16 @@ def box_mesh(size, color):
 MESHES = {1: box_mesh((60, 40, 30), (0.9, 0.3, 0.2)), 2: box_mesh((30, 30, 80), (0.2, 0.5, 0.9))}
 
 
-def save_tiny(stem, object_ids=(1, 2), class_agnostic=False, novel=False, seed=0):
+def save_tiny(stem, object_ids=(1, 2), class_agnostic=False, novel=False, seed=0, pose="regressor"):
     from scflow.checkpoint import save_checkpoint
     from scflow.config import get_preset
     from scflow.model.scflow import SCFlow
 
     torch.manual_seed(seed)
-    cfg, _ = get_preset("tiny", class_agnostic=class_agnostic, object_ids=tuple(object_ids))
+    cfg, _ = get_preset("tiny", class_agnostic=class_agnostic, object_ids=tuple(object_ids), pose=pose)
     model = SCFlow(cfg)
     with torch.no_grad():  # the output layers start as the identity update: make the network move poses
-        for prm in model.pose_head.parameters():
+        for prm in (model.pose_head.parameters() if model.pose_head is not None else ()):
             prm.add_(0.02 * torch.randn_like(prm))
     meta = {"object_ids": list(object_ids), "diameters": [100.0] * len(object_ids),
             "symmetric": [False] * len(object_ids), "novel_objects": novel}
@@ -91,6 +91,16 @@ def test_shapes_and_iteration_count(ckpt):
     # Instance shares add up to at most the total wall time, and to most of it.
     work = res.timings["total"] - res.timings["setup"]
     assert 0.5 * work <= float(res.instance_time.sum()) <= work + 1e-6
+
+
+def test_gauss_newton_checkpoint_refines_through_the_same_api(tmp_path):
+    ref = make_refiner(save_tiny(tmp_path / "gn", pose="gn"), cycles=2)
+    assert ref.cfg.pose == "gn" and ref.model.pose_head is None
+    res = ref.refine(images(), K_IMG, [1, 2, 1], GOOD, image_index=[0, 0, 1])
+    assert len(res.iter_poses) == 2 * ref.iters and torch.isfinite(res.poses).all()
+    R = res.poses[:, :3, :3]
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype).expand(3, 3, 3), atol=1e-6)
+    assert float((res.poses - torch.as_tensor(GOOD)).abs().max()) > 1e-3  # the random flow moves the poses
 
 
 def test_cycles_restart_from_refined_pose(ckpt):
