@@ -5,6 +5,7 @@ import csv
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -280,6 +281,37 @@ def test_training_reduces_pose_error_on_heldout_crops(dataset_root, tmp_path, on
     assert after["add0_mm"] == pytest.approx(before["add0_mm"])
     assert after["epe_px"] < 0.8 * min(after["epe0_px"], before["epe_px"])
     assert after["add_mm"] < after["add0_mm"]
+
+
+TINY_PRETRAINED = Path(__file__).resolve().parent / "assets" / "tiny_pretrained"
+FINETUNE_STEPS = 300
+FINETUNE_SET = {"lr": 1e-3, "w_flow": 1.0, "w_mask": 0.0}  # flow-heavy, as for the from-scratch test above
+
+
+@pytest.mark.slow
+def test_finetuning_a_pretrained_tiny_refiner_reduces_pose_error(dataset_root, tmp_path, one_thread):
+    """The paper's regressor needs ~10^4-10^5 crops before it corrects poses (README), more than a test can
+    train. The authors start from RAFT weights; we start from our own: tests/assets/tiny_pretrained, the
+    tiny preset trained by `scflow train` on synthetic data of the *demo* objects (tests/assets/README.md).
+    A few hundred fine-tuning steps on the one-object block split (an object it never saw) must bring
+    the held-out pose error clearly below the initial one, and below the pretrained network's own."""
+    from scflow.checkpoint import load_checkpoint
+    from scflow.data import heldout_batches, renderer_for
+    from scflow.train import evaluate, train
+
+    ds, objs, meshes, mcfg, tc = _pipeline(dataset_root, "test", seed=999, augment=False)
+    batches = heldout_batches(ds, 32, 8)
+    rend = renderer_for(objs, meshes, "torch")
+    pre, pcfg, _ = load_checkpoint(TINY_PRETRAINED, "cpu")
+    before = evaluate(pre, batches, rend, objs, pcfg, "cpu")
+    res = train(_opts(dataset_root, tmp_path / "F", steps=FINETUNE_STEPS, batch_size=4, log_every=50,
+                      init_from=str(TINY_PRETRAINED), overrides=dict(FINETUNE_SET)))
+    model, cfg, _ = load_checkpoint(tmp_path / "F" / "last", "cpu")
+    after = evaluate(model, batches, rend, objs, cfg, "cpu")
+    print(f"held-out: ADD init {after['add0_mm']:.1f} mm, pretrained {before['add_mm']:.1f}, fine-tuned "
+          f"{after['add_mm']:.1f}; EPE {before['epe_px']:.2f} -> {after['epe_px']:.2f} px ({res.seconds:.0f} s)")
+    assert after["add_mm"] < 0.9 * after["add0_mm"]
+    assert after["add_mm"] < before["add_mm"]
 
 
 def test_init_from_another_variant_copies_the_shared_weights(dataset_root, tmp_path, one_thread):
