@@ -214,7 +214,7 @@ def test_unknown_objects_are_a_checkpoint_error(ckpt, tmp_path):
     assert res.usable.all()
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped demo checkpoint is under-trained (5,000 CPU steps; see "
+@pytest.mark.xfail(strict=True, reason="the shipped demo checkpoint is under-trained (CPU budget; see "
                    "benchmarks/demo_refiner/README.md): it does not yet halve the pose error. strict: a "
                    "checkpoint that passes turns this into an XPASS failure, so the marker must then go")
 def test_demo_checkpoint_reduces_pose_error():
