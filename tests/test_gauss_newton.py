@@ -8,8 +8,8 @@ from scflow.config import get_preset
 from scflow.geometry import (axis_angle_to_matrix, depth_to_object_points, geodesic_angle, make_pose,
                              pose_induced_flow, project, transform_points)
 from scflow.model import SCFlow
-from scflow.model.gauss_newton import (cell_correspondences, gauss_newton_pose, pose_residual_jacobian,
-                                       projection_jacobian)
+from scflow.model.gauss_newton import (cell_correspondences, cell_targets, gauss_newton_pose,
+                                       pose_residual_jacobian, projection_jacobian)
 from scflow.model.scflow import cell_centre_points, low_res_pose_flow
 
 
@@ -119,8 +119,8 @@ def test_flow_targets_order_matches_cell_centre_points():
     T_t = make_pose(axis_angle_to_matrix(torch.tensor([[0.03, 0.05, -0.02]])) @ T0[:, :3, :3],
                     T0[:, :3, 3] + torch.tensor([3.0, -2.0, 15.0]))
     flow = low_res_pose_flow(Xc, vc, uv, K, T_t, S // 8)
-    Xg, coeff, target = cell_correspondences(Xc, vc, uv, flow)
-    T = gauss_newton_pose(T0, Xg, target, coeff.sum(2), K, steps=5, coeff=coeff)
+    Xg, coeff, base = cell_correspondences(Xc, vc, uv)
+    T = gauss_newton_pose(T0, Xg, cell_targets(base, flow), coeff.sum(2), K, steps=5, coeff=coeff)
     # The near-planar disc is badly conditioned in out-of-plane rotation, yet the fixed point is exact.
     assert float((T[:, :3, 3] - T_t[:, :3, 3]).norm(dim=-1).max()) < 0.05
     assert float(geodesic_angle(T[:, :3, :3], T_t[:, :3, :3]).max()) < math.radians(0.05)

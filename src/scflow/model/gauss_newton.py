@@ -94,16 +94,20 @@ def _apply_step(T: Tensor, xi: Tensor, max_angle: float, max_trans: float) -> Te
     return make_pose(axis_angle_to_matrix(w) @ T[:, :3, :3], t + v)
 
 
-def cell_correspondences(Xc: Tensor, vc: Tensor, uv: Tensor, flow_low: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The 1/8 flow as correspondences with exactly the meaning of scflow.model.scflow.low_res_pose_flow.
+def cell_correspondences(Xc: Tensor, vc: Tensor, uv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The 1/8 cells as correspondences with exactly the meaning of scflow.model.scflow.low_res_pose_flow.
 
-    Xc (B,h*w*4,3), vc (B,h*w*4), uv (h*w*4,2) from cell_centre_points; flow_low (B,2,h,w) in 1/8 px
-    -> (X (B,h*w,4,3), coeff (B,h*w,4) = valid/4, target (B,h*w,2)): cell n matches when
-    sum_g coeff_g (project(T X_g) - uv_g) = 8 flow_n, i.e. low_res_pose_flow(T) == flow_low there, so the
+    Xc (B,h*w*4,3), vc (B,h*w*4), uv (h*w*4,2) from cell_centre_points -> (X (B,h*w,4,3),
+    coeff (B,h*w,4) = valid/4, base (B,h*w,2) = sum_g coeff_g uv_g). Cell n matches a flow when
+    sum_g coeff_g (project(T X_g) - uv_g) = 8 flow_n, i.e. low_res_pose_flow(T) == flow there, so the
     solver's fixed point is the pose whose pose-induced flow (the next lookup) is the network's flow.
+    Fixed through the GRU loop: made once, with the targets of each iteration from cell_targets.
     """
     B = Xc.shape[0]
-    X = Xc.reshape(B, -1, 4, 3)
     coeff = vc.reshape(B, -1, 4) / 4.0
-    base = (coeff[..., None] * uv.reshape(1, -1, 4, 2)).sum(2)
-    return X, coeff, base + 8.0 * flow_low.permute(0, 2, 3, 1).reshape(B, -1, 2)
+    return Xc.reshape(B, -1, 4, 3), coeff, (coeff[..., None] * uv.reshape(1, -1, 4, 2)).sum(2)
+
+
+def cell_targets(base: Tensor, flow_low: Tensor) -> Tensor:
+    """Targets (B,h*w,2) of cell_correspondences for a 1/8 flow (B,2,h,w) in 1/8 px."""
+    return base + 8.0 * flow_low.permute(0, 2, 3, 1).reshape(base.shape)

@@ -15,7 +15,7 @@ from scflow.geometry import (apply_pose_update, depth_to_object_points, pixel_gr
                              transform_points)
 from scflow.model.corr import CorrBlock
 from scflow.model.encoder import BasicEncoder
-from scflow.model.gauss_newton import cell_correspondences, gauss_newton_pose
+from scflow.model.gauss_newton import cell_correspondences, cell_targets, gauss_newton_pose
 from scflow.model.pnp import PnPParams, pnp_poses
 from scflow.model.pose_head import PoseHead
 from scflow.model.update import UpdateBlock, upsample_bilinear, upsample_convex
@@ -141,6 +141,10 @@ class SCFlow(nn.Module):
         hs = S // 8
         Xc, vc, uvc = cell_centre_points(X, fg)
         only_last = return_flows == "last" and shape_lookup and not use_pnp
+        if cfg.pose == "gn":  # the solver's correspondences are fixed through the loop; only targets change
+            with _fp32_geometry(real):
+                Xg, coeff, base = cell_correspondences(Xc.float(), vc.float(), uvc.float())
+                w_cells = coeff.sum(2)
 
         def full_at(k: int) -> bool:  # full-resolution flow (and mask) wanted at iteration k
             return (k == iters - 1) if only_last else bool(return_flows) or use_pnp
@@ -184,13 +188,10 @@ class SCFlow(nn.Module):
                 # the pose loss reaches the flow and the visibility weights through the solve (with detached
                 # weights the GN pose followed bad flow: held-out ADD +16% instead of -0.3% after 300 tiny steps).
                 with _fp32_geometry(real):
-                    Xg, coeff, target = cell_correspondences(Xc.float(), vc.float(), uvc.float(), flow.float())
-                    w = coeff.sum(2)
-                    if mask_low is not None:
-                        w = w * mask_low.float().reshape(B, -1)
-                    T = gauss_newton_pose(T.detach().float(), Xg, target, w, K.float(), steps=cfg.gn_steps,
-                                          huber_px=cfg.gn_huber_px, min_points=cfg.pnp_min_points,
-                                          coeff=coeff).to(real.dtype)
+                    w = w_cells if mask_low is None else w_cells * mask_low.float().reshape(B, -1)
+                    T = gauss_newton_pose(T.detach().float(), Xg, cell_targets(base, flow.float()), w, K.float(),
+                                          steps=cfg.gn_steps, huber_px=cfg.gn_huber_px,
+                                          min_points=cfg.pnp_min_points, coeff=coeff).to(real.dtype)
             elif use_pnp:
                 sel = fg
                 if masks:  # prefer pixels the mask head calls visible, if enough of them
