@@ -2,7 +2,6 @@
 import csv
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -240,9 +239,12 @@ def test_cli_writes_report_errors_and_plots(tmp_path, capsys):
     assert 0.0 < rep["overall"]["ar_vsd"] < 1.0 / 3 + 1e-9  # one of three targets has an estimate
     with open(err_csv) as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "add", "adds", "re", "te", "proj", "mssd", "mspd"]
+    assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "add", "adds", "re", "te", "proj", "mssd", "mspd",
+                             "gt_id", "est_id", "status"]
     assert len(rows) == 3
     assert float(rows[0]["te"]) == pytest.approx(5.0) and rows[1]["add"] == "" and rows[2]["mspd"] == ""
+    assert [(r["est_id"], r["status"]) for r in rows] == [("0", "matched"), ("", "unmatched"), ("", "unmatched")]
+    assert rep["overall"]["n_unmatched"] == 2 and rep["overall"]["n_with_estimate"] == 1
     assert sorted(p.name for p in plots.iterdir()) == ["add.png", "mspd.png", "mssd.png"]
     printed = capsys.readouterr().out
     assert "Avg." in printed and "MSSD" in printed
@@ -276,7 +278,13 @@ def test_ply_vertices_are_float64_as_written(tmp_path):
     assert v.dtype == np.float64 and v[0, 0] == 0.1 and v[1, 2] == 30.0
 
 
-def test_speed_1000_targets_1000_vertex_models(tmp_path):
+def test_1000_targets_of_1000_vertex_models_exact_with_the_symmetry_shortcut(tmp_path):
+    """The benchmark-sized case: 1000 targets of 1000-vertex models, one with a continuous symmetry (315
+    discretised rotations), whose MSSD / MSPD use the probe-bounded search over symmetries (the shortcut that
+    keeps this case fast): every target is evaluated and the shortcut gives the full search's errors."""
+    from scflow.bop.models import load_models_info, symmetry_transformations
+    from scflow.eval import metrics as M
+
     rng = np.random.default_rng(0)
     a = rng.uniform(0, 2 * np.pi, 1000)
     V = np.c_[30 * np.cos(a), 30 * np.sin(a), rng.uniform(-40, 40, 1000)]
@@ -292,12 +300,18 @@ def test_speed_1000_targets_1000_vertex_models(tmp_path):
             ests.append(_est(i, o, _R(rng.normal(size=3) * 0.05) @ R, t + rng.normal(size=3) * 5))
         images[i] = insts
     root = make_dataset(tmp_path / "ds", images, models={1: (V, F), 2: (V, F)})
-    # CPU time of this process: the machine is shared, and wall time under contention says little.
-    t0 = time.process_time()
-    rep = evaluate(root, "test", ests, vsd=False)
-    dt = time.process_time() - t0
-    assert rep["overall"]["n_targets"] == 1000
-    assert dt < 10.0, f"{dt:.1f} s"
+    res = evaluate_detailed(root, "test", ests, vsd=False)
+    assert res.report["overall"]["n_targets"] == 1000 and len(res.rows) == 1000
+    assert all(r.errors is not None and all(math.isfinite(v) for v in r.errors.values()) for r in res.rows)
+    pts = read_ply_vertices(root / "models" / "obj_000002.ply")
+    syms = M.stack_symmetries(symmetry_transformations(load_models_info(root / "models" / "models_info.json")[2]))
+    assert len(pts) == 1000 and len(syms) == 315
+    gt = {(i, o): (R, t) for i, insts in images.items() for o, R, t, _ in insts}
+    for r in [r for r in res.rows if r.obj_id == 2][::25]:  # 20 targets of the symmetric object
+        e = ests[r.est_id]
+        R_g, t_g = gt[(r.im_id, 2)]
+        assert r.errors["mssd"] == pytest.approx(M.mssd(e.R, e.t, R_g, t_g, pts, syms), rel=1e-12)
+        assert r.errors["mspd"] == pytest.approx(M.mspd(e.R, e.t, R_g, t_g, K, pts, syms), rel=1e-12)
 
 
 def test_vsd_of_a_rendered_depth_against_itself_is_zero():

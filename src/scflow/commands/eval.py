@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results", required=True, metavar="RESULTS.csv", help="pose estimates, BOP19 results CSV")
     p.add_argument("--out", required=True, metavar="REPORT.json", help="report: overall and per-object metrics")
     p.add_argument("--errors", default=None, metavar="ERRORS.csv",
-                   help="per-target errors (mm, deg, px) of the matched (else best-scoring) estimate")
+                   help="per-target errors (mm, deg, px) of the estimate paired with each target (empty when unmatched; docs/bop.md)")
     p.add_argument("--plots", default=None, metavar="DIR", help="write accuracy-vs-threshold PNGs here")
     p.add_argument("--vsd", choices=("auto", "on", "off"), default="auto",
                    help="VSD needs depth images and rendering; auto = when depth exists (default auto)")

@@ -4,7 +4,8 @@ Follows the toolkit's eval_calc_errors.py / eval_calc_scores.py (see bop19.py an
 models from `models_eval/` when present (else `models/`), vertices read in float64 exactly as the PLY
 stores them, top-`inst_count` estimates per object per image, every estimate against every GT instance
 of its object, the toolkit's pre-checks, VSD on depth rendered at the full image size with the image's K
-(all poses of one image in one render call).
+(all poses of one image in one render call). The per-target rows (ERRORS.csv, re/te medians, AUC) pair each
+target with one estimate of its own (`bop19.pair_targets`, see `_error_rows`).
 """
 from __future__ import annotations
 
@@ -347,6 +348,9 @@ def evaluate_detailed(dataset_root: str | os.PathLike, split: str = "test", esti
         "symmetric_obj_ids": sorted(o for o, m in models.items() if m.symmetric),
         "add_rule": "BOP greedy matching on error 'ad' (ADD-S if symmetric), e/d < k strict; accuracy = matched/n_targets",
         "auc_rule": "exact integral over 0-100 mm of fraction(ADD(-S) < th) of the ERRORS.csv estimate, normalised",
+        "pairing_rule": ("per-target rows (ERRORS.csv, re/te medians, AUC): the estimate the BOP matching on ADD(-S) "
+                         "at 0.1d assigns, else a leftover estimate (descending score, lowest raw ADD(-S)), one per "
+                         "target, else unmatched (no errors, not in the medians, n_unmatched)"),
         "overall_rule": "add_*, auc_*, acc_5deg_5cm: mean over objects; ar_*: BOP recalls over all targets",
     }
     return EvalResult(build_report(groups, rows, ar, meta), rows, groups)
@@ -363,17 +367,25 @@ def _raw_errors(R_e, t_e, R_g, t_g, K, mdl: ObjectModel) -> dict[str, float]:
 
 
 def _error_rows(grp: bop19.TargetGroup, raw: dict) -> list[ErrorRow]:
-    """One row per valid GT: errors of the estimate matched under ADD(-S) 0.1d, else of the best-scoring one."""
-    m = bop19.matched_estimates(grp, "ad", [bop19.ADD_THRESHOLDS["0.1d"]])
+    """One row per valid GT, with the raw errors of the estimate paired with it (`bop19.pair_targets`):
+    the estimate the BOP matching on ADD(-S) at 0.1 d assigns to it (`matched`), else one of the
+    estimates that matching left unused (descending score, each to the free target with the lowest raw
+    ADD(-S)), else none (`errors` None: 'unmatched', left out of the medians). Never an estimate already
+    given to another instance of the object."""
+    rank = np.zeros((len(grp.est_ids), len(grp.gt_ids)))
+    for (a, b), r in raw.items():
+        rank[a, b] = r["ad"]
+    pair, hit = bop19.pair_targets(grp, "ad", bop19.ADD_THRESHOLDS["0.1d"], rank)
     out = []
     for b, g in enumerate(grp.gt_ids):
         if not grp.gt_valid[b]:
             continue
-        if not grp.est_ids:
+        a = int(pair[b])
+        if a < 0:
             out.append(ErrorRow(grp.scene_id, grp.im_id, grp.obj_id, g, None))
             continue
-        a = int(m[b]) if m[b] >= 0 else 0
-        out.append(ErrorRow(grp.scene_id, grp.im_id, grp.obj_id, g, raw[(a, b)], matched=bool(m[b] >= 0)))
+        out.append(ErrorRow(grp.scene_id, grp.im_id, grp.obj_id, g, raw[(a, b)], matched=bool(hit[b]),
+                            est_id=int(grp.est_ids[a])))
     return out
 
 

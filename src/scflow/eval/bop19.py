@@ -167,6 +167,34 @@ def matched_estimates(group: TargetGroup, key: str, thresholds: Sequence[float])
     return match_group(group.errors[key], thresholds, group.gt_valid)
 
 
+def pair_targets(group: TargetGroup, key: str, threshold: float, rank: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One estimate per target for the per-target error rows (ERRORS.csv, re/te medians, AUC).
+
+    The BOP matching is per error function and threshold, so the rows need a single pairing of their own:
+    1. the BOP greedy matching (`match_group`) on error `key` at `threshold` (scflow: ADD(-S) at 0.1 d):
+       a target it matches takes the estimate it assigns;
+    2. the estimates that matching left unused, in descending score, each take the not-yet-paired valid
+       GT with the lowest `rank` error (E, G) (scflow: raw ADD(-S) in mm, no threshold, no pre-check;
+       ties: lowest gt index), the toolkit's greedy rule with an infinite threshold.
+    Each estimate goes to at most one target and only to a GT of its own object and image; a valid GT
+    left when the estimates run out gets -1 (unmatched); an invalid GT always gets -1.
+    Returns (pair (G,) local estimate index or -1, hit (G,) bool: paired in step 1)."""
+    G = len(group.gt_ids)
+    m = matched_estimates(group, key, [threshold])
+    pair = m.copy()
+    used = {int(e) for e in m if e >= 0}
+    rank = np.nan_to_num(np.asarray(rank, dtype=np.float64), nan=np.inf)
+    for e in range(len(group.est_ids)):
+        if e in used:
+            continue
+        free = [g for g in range(G) if group.gt_valid[g] and pair[g] < 0]
+        if not free:
+            break
+        g = min(free, key=lambda j: (rank[e, j], j))
+        pair[g] = e
+    return pair, m >= 0
+
+
 @dataclass
 class AverageRecalls:
     """BOP19 average recalls, overall (over all targets) and per object (mean of the per-object recalls).

@@ -4,6 +4,11 @@ Choices (documented for users in `scflow eval --help` and the report's "meta"):
 - ADD(-S) accuracy at k*d uses BOP matching with error type `ad` (ADI for symmetric objects, ADD otherwise,
   inf when ||t_e - t_g|| >= d): per target instance, the estimate matched greedily (descending score,
   lowest error, strict e/d < k); accuracy = matched / n_targets of the object. Overall = mean over objects.
+- Per-target rows (ERRORS.csv, the re/te medians, AUC): one estimate per target instance, never one given to
+  another instance of the object (`bop19.pair_targets`): the estimate the BOP matching on ADD(-S) at 0.1 d
+  assigns to it (status "matched"), else one the matching left unused, handed out in descending score to
+  the free target with the lowest raw ADD(-S) ("paired"), else none ("unmatched": empty error columns,
+  left out of the re/te medians, counted in n_unmatched = n_targets - n_with_estimate).
 - AUC of ADD(-S): per target, the ADD(-S) error e (mm) of the estimate listed in ERRORS.csv (inf when
   none); accuracy(th) = fraction of targets with e < th; AUC = (1/100) * integral_0^100 accuracy(th) dth,
   computed exactly: mean over targets of max(0, 100 - e) / 100. (The PoseCNN "VOCap" variant takes the
@@ -22,20 +27,31 @@ import numpy as np
 from scflow.eval import bop19
 
 ERROR_COLUMNS = ("add", "adds", "re", "te", "proj", "mssd", "mspd")
-CSV_HEADER = "scene_id,im_id,obj_id," + ",".join(ERROR_COLUMNS)
+# gt_id: index in the image's scene_gt list; est_id: 0-based index of the paired estimate in the
+# estimates given (the results file's rows in order), empty when unmatched; status: ErrorRow.status.
+CSV_HEADER = "scene_id,im_id,obj_id," + ",".join(ERROR_COLUMNS) + ",gt_id,est_id,status"
 AUC_MAX_MM = 100.0
 
 
 @dataclass
 class ErrorRow:
-    """One target instance (a valid GT) and the raw errors (mm, deg, px) of its estimate, or None."""
+    """One target instance (a valid GT) and the raw errors (mm, deg, px) of the estimate paired with it
+    (module docstring), or None when it has none."""
 
     scene_id: int
     im_id: int
     obj_id: int
     gt_id: int
     errors: dict[str, float] | None  # keys ERROR_COLUMNS + "ad" (the ADD(-S) value); None: no estimate
-    matched: bool = False  # matched under ADD(-S) 0.1d
+    matched: bool = False  # the estimate is the one the BOP matching on ADD(-S) at 0.1d gives this target
+    est_id: int | None = None  # index of the paired estimate in the estimates given; None: unmatched
+
+    @property
+    def status(self) -> str:
+        """'matched' (BOP ADD(-S)-0.1d match), 'paired' (a leftover estimate) or 'unmatched' (none)."""
+        if self.errors is None:
+            return "unmatched"
+        return "matched" if self.matched else "paired"
 
 
 def auc(errors_mm: Sequence[float], max_mm: float = AUC_MAX_MM) -> float:
@@ -91,7 +107,7 @@ def build_report(groups: Sequence[bop19.TargetGroup], rows: Sequence[ErrorRow], 
             ar_mssd=ar.obj_ar_mssd[o], ar_mspd=ar.obj_ar_mspd[o], ar=ar.obj_ar(o),
             acc_5deg_5cm=rete.obj_recall(o),
             re_median_deg=_median([e["re"] for e in est]), te_median_mm=_median([e["te"] for e in est]),
-            n_targets=add_scores["0.1d"].obj_n[o], n_with_estimate=len(est),
+            n_targets=add_scores["0.1d"].obj_n[o], n_with_estimate=len(est), n_unmatched=len(orows) - len(est),
         )
         per_object[str(o)] = d
     objs = list(per_object.values())
@@ -104,6 +120,7 @@ def build_report(groups: Sequence[bop19.TargetGroup], rows: Sequence[ErrorRow], 
         acc_5deg_5cm=_mean([d["acc_5deg_5cm"] for d in objs]),
         re_median_deg=_median([e["re"] for e in est_all]), te_median_mm=_median([e["te"] for e in est_all]),
         n_targets=int(sum(d["n_targets"] for d in objs)), n_with_estimate=len(est_all),
+        n_unmatched=int(sum(d["n_unmatched"] for d in objs)),
         n_objects=len(objs),
     )
     for k in ("add_0.05d", "add_0.1d", "add_0.2d", "add_0.5d", "auc_add", "auc_adds", "auc_add_vocap", "acc_5deg_5cm"):
@@ -121,6 +138,7 @@ def errors_csv_text(rows: Sequence[ErrorRow]) -> str:
     lines = [CSV_HEADER]
     for r in rows:
         vals = ["" for _ in ERROR_COLUMNS] if r.errors is None else [_fmt(r.errors[c]) for c in ERROR_COLUMNS]
+        vals += [str(r.gt_id), "" if r.est_id is None else str(r.est_id), r.status]
         lines.append(f"{r.scene_id},{r.im_id},{r.obj_id}," + ",".join(vals))
     return "\n".join(lines) + "\n"
 
@@ -147,22 +165,24 @@ def _num(x: float | None, w: int = 6) -> str:
 
 def format_table(report: dict) -> str:
     """Human-readable table (percentages), one row per object, then Avg. (ADD over objects, AR over targets)."""
-    head = (f"{'obj':>6} {'n':>6} {'.05d':>5} {'0.1d':>5} {'0.2d':>5} {'0.5d':>5} {'AUC':>5} {'5/5':>5} "
-            f"{'VSD':>5} {'MSSD':>5} {'MSPD':>5} {'AR':>5} {'re°':>6} {'te mm':>6}")
+    head = (f"{'obj':>6} {'n':>6} {'unm.':>5} {'.05d':>5} {'0.1d':>5} {'0.2d':>5} {'0.5d':>5} {'AUC':>5} "
+            f"{'5/5':>5} {'VSD':>5} {'MSSD':>5} {'MSPD':>5} {'AR':>5} {'re°':>6} {'te mm':>6}")
     lines = ["ADD(-S) accuracy [%] at k*diameter, AUC of ADD(-S) 0-100 mm, 5deg/5cm, BOP19 average recalls [%],",
-             "median rotation / translation errors", head, "-" * len(head)]
+             "median rotation / translation errors of the targets' paired estimates", head, "-" * len(head)]
 
     def row(name: str, d: dict) -> str:
-        return (f"{name:>6} {d['n_targets']:>6} {_pct(d['add_0.05d'])} {_pct(d['add_0.1d'])} {_pct(d['add_0.2d'])} "
-                f"{_pct(d['add_0.5d'])} {_pct(d['auc_add'])} {_pct(d['acc_5deg_5cm'])} {_pct(d['ar_vsd'])} "
-                f"{_pct(d['ar_mssd'])} {_pct(d['ar_mspd'])} {_pct(d['ar'])} {_num(d['re_median_deg'])} "
-                f"{_num(d['te_median_mm'])}")
+        unm = "-" if d.get("n_unmatched") is None else d["n_unmatched"]
+        return (f"{name:>6} {d['n_targets']:>6} {unm:>5} {_pct(d['add_0.05d'])} {_pct(d['add_0.1d'])} "
+                f"{_pct(d['add_0.2d'])} {_pct(d['add_0.5d'])} {_pct(d['auc_add'])} {_pct(d['acc_5deg_5cm'])} "
+                f"{_pct(d['ar_vsd'])} {_pct(d['ar_mssd'])} {_pct(d['ar_mspd'])} {_pct(d['ar'])} "
+                f"{_num(d['re_median_deg'])} {_num(d['te_median_mm'])}")
 
     for o, d in sorted(report["per_object"].items(), key=lambda kv: int(kv[0])):
         lines.append(row(o, d))
     lines.append("-" * len(head))
     lines.append(row("Avg.", report["overall"]))
     lines.append("Avg.: ADD(-S), AUC, 5/5 = mean over objects; VSD, MSSD, MSPD, AR = BOP recalls over all targets")
+    lines.append("unm. = targets left without an estimate (one estimate per target; not in the re/te medians)")
     return "\n".join(lines)
 
 
