@@ -374,3 +374,37 @@ def test_demo_dataset_built_once(tmp_path, monkeypatch):
     assert assets.demo_dataset_dir() == root
     assert (root / "test" / "000000" / "rgb" / "000000.png").stat().st_mtime_ns == stamp
     assert not [p for p in root.parent.iterdir() if p.name.startswith(".")]  # no temp folders left
+
+
+def test_cli_warns_objects_that_cannot_fit_the_camera_distances(tmp_path, capsys):
+    """`scflow synth` warns, one stderr line per object, when an object is wider than the frame at the
+    nearest camera distance or under ~10 px at the farthest: the user's duck imported with one bare
+    --scale 1000 (1.9 m), a 12 mm domino, and a plausible 90 mm box that gets no warning."""
+    import trimesh
+
+    from scflow.bop.models import load_models_info
+    from scflow.cli import main
+
+    m = tmp_path / "meshes"
+    m.mkdir()
+    trimesh.creation.box((1.0, 1.0, 1.3)).export(m / "duck.obj")
+    trimesh.creation.box((0.0254, 0.00635, 0.0508)).export(m / "domino.obj")
+    trimesh.creation.box((0.06, 0.05, 0.04)).export(m / "box.obj")
+    models = tmp_path / "models"
+    assert main(["models", "import", str(m / "duck.obj"), str(m / "domino.obj"), str(m / "box.obj"), "--out",
+                 str(models), "--scale", "1000", "--diameter", "domino.obj=12"]) == 0
+    capsys.readouterr()
+    assert main(["synth", "--models", str(models), "--out", str(tmp_path / "data"), "--images", "0",
+                 "--no-progress"]) == 0
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 2, err
+    assert err[0].startswith("warning: obj 1 (diameter 1921 mm) is 3688 px across at the nearest camera distance "
+                             "(300 mm; 1106 px at 1000 mm), more than the 640x480 frame")
+    assert err[1].startswith("warning: obj 2 (diameter 12 mm) is only 6.9 px across at the farthest camera "
+                             "distance (1000 mm), under 10 px")
+    assert all("scflow models import --scale" in ln for ln in err)
+    # the shipped demo objects fit the default camera: `make demo` stays quiet
+    from scflow.assets import demo_models_dir
+
+    infos = load_models_info(demo_models_dir() / "models_info.json")
+    assert synth.fit_warnings({o: i.diameter for o, i in infos.items()}, synth.default_K(640, 480), 640, 480) == []

@@ -1,6 +1,10 @@
 """Meshes -> a BOP `models/` folder: obj_XXXXXX.ply in mm, centred on the 3D box centre, with normals,
 colours or texture, and models_info.json (diameter, box, symmetries).
 
+Units: `--scale` / `--diameter` per mesh ("duck.obj=50" for one mesh, a bare "1000" for the others). Every
+imported diameter must be a plausible tabletop size (PLAUSIBLE_DIAMETER_MM, 10-2000 mm): anything else is
+almost always a unit mistake, refused with the --scale that would fit, unless force=True.
+
 Symmetry specs (one per object symmetry, in the centred model frame):
   "ID:continuous:AXIS[@ox,oy,oz]"  AXIS = x|y|z or "ax,ay,az"; offset in mm, default the origin
   "ID:discrete:a,b,...,p"          one 4x4 row-major transform (16 numbers, t in mm)
@@ -35,6 +39,7 @@ class ImportedModel:
     info: object  # bop.models.ModelInfo
     scale: float
     symmetry_residual_mm: float | None  # worst surface gap after applying the declared symmetries
+    warning: str | None = None  # set for an implausible diameter kept with force=True
 
 
 def _vec3(text: str, where: str, what: str) -> np.ndarray:
@@ -173,24 +178,165 @@ def symmetry_residual(mesh, spec: SymmetrySpec, n: int = 2000) -> float:
     return worst
 
 
+# Diameters outside this range (mm) are not tabletop objects: almost always a unit mistake.
+PLAUSIBLE_DIAMETER_MM = (10.0, 2000.0)
+# Hints for an implausible diameter: unit guesses (total scale from the file's units to mm, label) whose
+# result is plausible, the one nearest a typical tabletop size first.
+TYPICAL_DIAMETER_MM = 150.0
+_UNIT_GUESSES = ((1000.0, "metres"), (10.0, "centimetres"), (1.0, "millimetres already"))
+
+
+def _positive(text, where: str) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise InputError(where, f"'{text}' is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(where, f"must be a positive number, got {text}")
+    return v
+
+
+def per_mesh_values(values, paths: Sequence[Path], flag: str) -> list[float | None]:
+    """One value (or None) per mesh from `--scale`/`--diameter` style specs.
+
+    values: None; a number (every mesh); or specs "FACTOR" (every mesh not named elsewhere) and
+    "NAME=FACTOR" (the mesh whose file name, or path as typed, is NAME), as a string or a list of them;
+    or a dict {NAME or None: FACTOR}. A NAME that matches no mesh, or several meshes of the same file name
+    (then give the path as typed), is an InputError, as are two defaults or one NAME given twice."""
+    return _per_mesh(values, paths, flag)[0]
+
+
+def _per_mesh(values, paths: Sequence[Path], flag: str) -> tuple[list[float | None], list[bool]]:
+    """per_mesh_values and, per mesh, whether its value was named for it (NAME=FACTOR)."""
+    n = len(paths)
+    if values is None:
+        return [None] * n, [False] * n
+    if isinstance(values, (int, float)) and not isinstance(values, bool):
+        return [_positive(values, flag)] * n, [False] * n
+    items: list[tuple[str | None, float, str]] = []
+    if isinstance(values, dict):
+        for k, v in values.items():
+            spec = f"{k}={v}" if k is not None else str(v)
+            items.append((None if k is None else str(k), _positive(v, f"{flag} {spec}"), spec))
+    else:
+        for spec in [values] if isinstance(values, str) else values:
+            spec = str(spec).strip()
+            name, sep, num = spec.rpartition("=")
+            if sep and not name:
+                raise InputError(f"{flag} {spec}", "expected FACTOR or NAME=FACTOR (NAME = the mesh's file name)")
+            items.append((name if sep else None, _positive(num if sep else spec, f"{flag} {spec}"), spec))
+    default = None
+    out: list[float | None] = [None] * n
+    named: dict[int, str] = {}
+    for name, v, spec in items:
+        where = f"{flag} {spec}"
+        if name is None:
+            if default is not None:
+                raise InputError(where, f"two values for all meshes ({default:g} and {v:g}); name the mesh of "
+                                 "one of them as NAME=FACTOR")
+            default = v
+            continue
+        hits = [i for i, p in enumerate(paths) if name == str(p)]
+        if not hits:
+            hits = [i for i, p in enumerate(paths) if name == p.name]
+        if not hits:
+            raise InputError(where, f"'{name}' is none of the meshes given ({', '.join(p.name for p in paths)})")
+        if len(hits) > 1:
+            raise InputError(where, f"'{name}' matches {len(hits)} meshes ({', '.join(str(paths[i]) for i in hits)}); "
+                             "name one by its path as typed")
+        i = hits[0]
+        if i in named:
+            raise InputError(where, f"{paths[i]} is given two values ({named[i]} and {spec})")
+        named[i] = spec
+        out[i] = v
+    return [v if i in named else default for i, v in enumerate(out)], [i in named for i in range(n)]
+
+
+def _mesh_key(paths: Sequence[Path], i: int) -> str:
+    """How a hint names mesh i in NAME=FACTOR: its file name, or its path when the name is not unique."""
+    p = paths[i]
+    return p.name if sum(q.name == p.name for q in paths) == 1 else str(p)
+
+
+def scale_guesses(raw_diameter: float, scale: float = 1.0) -> list[tuple[float, str | None]]:
+    """Total scales (file units -> mm) that make a mesh of diameter raw_diameter (file units) plausible,
+    as (scale, unit label): metres / centimetres / millimetres where they fit (not the current `scale`),
+    the most typical size first; else one power of ten with no label."""
+    lo, hi = PLAUSIBLE_DIAMETER_MM
+    out = [(s, lab) for s, lab in _UNIT_GUESSES if s != scale and lo <= raw_diameter * s <= hi]
+    out.sort(key=lambda g: abs(math.log(raw_diameter * g[0] / TYPICAL_DIAMETER_MM)))
+    if not out and raw_diameter > 0:
+        out = [(10.0 ** round(math.log10(TYPICAL_DIAMETER_MM / raw_diameter)), None)]
+    return out
+
+
+def plausibility_problem(raw_diameter: float, scale: float, from_diameter: bool, key: str | None,
+                         short: bool = False) -> str | None:
+    """None when the imported diameter raw_diameter*scale (mm) is in PLAUSIBLE_DIAMETER_MM, else the
+    problem and a hint: the --scale values (for `key`, the mesh's NAME, or None for a bare --scale)
+    that would make it plausible in common units (`short`: the diameter and the best guess only)."""
+    lo, hi = PLAUSIBLE_DIAMETER_MM
+    d = raw_diameter * scale
+    if lo <= d <= hi:
+        return None
+    what = "too small" if d < lo else "too large"
+    if from_diameter:
+        if short:
+            return f"--diameter {d:g} mm"
+        return (f"--diameter {d:g} mm is {what} for a tabletop object (plausible: {lo:g}-{hi:,.0f} mm); "
+                "pass --force if it is right")
+    opt = f"--scale {key}=" if key else "--scale "
+    guesses = scale_guesses(raw_diameter, scale)
+
+    def one(s, lab):
+        return f"{'looks like ' + lab + ': ' if lab else 'try '}{opt}{s:g} ({_mm(raw_diameter * s)} mm)"
+
+    if short:
+        return f"{_mm(d)} mm" + (f", {one(*guesses[0])}" if guesses else "")
+    if guesses and guesses[0][1]:
+        hint = "looks like " + " or ".join(f"{lab}: {opt}{s:g} ({_mm(raw_diameter * s)} mm)"
+                                           for s, lab in guesses[:2])
+    else:
+        hint = one(*guesses[0]) if guesses else "check its units"
+    name = f" {key}=MM" if key else " MM"
+    return (f"diameter {_mm(d)} mm is {what} for a tabletop object (plausible: {lo:g}-{hi:,.0f} mm); {hint}; "
+            f"or give its real size with --diameter{name}, or --force to keep it")
+
+
+def _mm(d: float) -> str:
+    return f"{d:,.0f}" if d >= 1000 else f"{d:.4g}"
+
+
 def import_models(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike,
-                  ids: Sequence[int] | None = None, scale: float | None = None, diameter: float | None = None,
-                  symmetries: Iterable[str] | dict | None = None) -> list[ImportedModel]:
+                  ids: Sequence[int] | None = None, scale=None, diameter=None,
+                  symmetries: Iterable[str] | dict | None = None, force: bool = False) -> list[ImportedModel]:
     """Convert meshes to BOP models in `out_dir` (merged into an existing models_info.json).
 
-    `scale` multiplies every mesh (e.g. 1000 for metres); `diameter` instead rescales each mesh to that
-    diameter in mm. Without either, a mesh whose diameter is < 1 is refused as metres (MeshError)."""
+    scale / diameter: per mesh (see `per_mesh_values`): a number for every mesh, or specs such as
+    ["duck.obj=50", "1000"] (NAME=FACTOR for the mesh of that file name, a bare number for the others).
+    `scale` multiplies the vertices (1000 for metres); `diameter` rescales the mesh to that diameter in mm.
+    A mesh may have one or the other: a value named for the mesh wins over a bare default of the other
+    flag; both named, or both bare, is an InputError.
+    Every imported diameter must lie in PLAUSIBLE_DIAMETER_MM (10-2000 mm), else MeshError with a hint
+    naming the file and the scale that would fit, unless `force` (then the record carries a warning).
+    Nothing is written unless every mesh passes."""
     from scflow.bop.models import compute_model_info, load_models_info, model_path, save_models_info
+    from scflow.errors import MeshError
     from scflow.mesh import Mesh, load_mesh, save_ply
 
     paths = [Path(p) for p in paths]
     if not paths:
         raise InputError("models import", "no mesh files given")
-    if scale is not None and diameter is not None:
-        raise InputError("models import", "give --scale or --diameter, not both")
-    for v, nm in ((scale, "scale"), (diameter, "diameter")):
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise InputError(f"--{nm}", f"must be a positive number, got {v}")
+    scales, named_s = _per_mesh(scale, paths, "--scale")
+    diams, named_d = _per_mesh(diameter, paths, "--diameter")
+    for i, p in enumerate(paths):
+        if scales[i] is not None and diams[i] is not None:
+            if named_s[i] and not named_d[i]:
+                diams[i] = None
+            elif named_d[i] and not named_s[i]:
+                scales[i] = None
+            else:
+                raise InputError(str(p), f"both --scale {scales[i]:g} and --diameter {diams[i]:g} apply; give one")
     ids = list(range(1, len(paths) + 1)) if ids is None else [int(i) for i in ids]
     if len(ids) != len(paths):
         raise InputError("--ids", f"{len(ids)} ids for {len(paths)} meshes")
@@ -201,27 +347,41 @@ def import_models(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike
     info_path = out_dir / "models_info.json"
     infos = load_models_info(info_path) if info_path.is_file() else {}
 
-    meshes = []
-    for p in paths:  # load and check all first, so a bad mesh leaves out_dir untouched
-        m = load_mesh(p, scale=scale, allow_metres=diameter is not None)
-        s = scale if scale is not None else 1.0
-        if diameter is not None:
-            f = diameter / m.diameter
-            m = Mesh(m.vertices * np.float32(f), m.faces, m.normals, m.colors, m.uv, m.texture, m.name)
-            s = f
+    meshes, problems = [], []
+    for i, p in enumerate(paths):  # load and check all first, so a bad mesh leaves out_dir untouched
+        m = load_mesh(p, allow_metres=True)
+        raw = float(m.diameter)
+        if diams[i] is not None:
+            s = diams[i] / raw if raw > 0 else 1.0
+        else:
+            s = scales[i] if scales[i] is not None else 1.0
+        if s != 1.0:
+            m = Mesh(m.vertices * np.float32(s), m.faces, m.normals, m.colors, m.uv, m.texture, m.name)
         centre = (m.vertices.astype(np.float64).min(0) + m.vertices.astype(np.float64).max(0)) / 2
         m = Mesh((m.vertices.astype(np.float64) - centre).astype(np.float32), m.faces, m.normals, m.colors,
                  m.uv, m.texture, m.name)
-        meshes.append((p, m, s))
+        key = _mesh_key(paths, i) if len(paths) > 1 else None
+        prob = plausibility_problem(raw, s, diams[i] is not None, key)
+        if prob is not None:
+            problems.append((str(p), prob, plausibility_problem(raw, s, diams[i] is not None, key, short=True)))
+        meshes.append((p, m, s, f"{p}: {prob}" if prob else None))
+    if problems and not force:
+        where, prob, _ = problems[0]
+        more = f" (also implausible: {'; '.join(f'{w} {sh}' for w, _, sh in problems[1:])})" \
+            if len(problems) > 1 else ""
+        raise MeshError(where, prob + more)
 
     records = []
-    for oid, (p, m, s) in zip(ids, meshes):
+    for oid, (p, m, s, warn) in zip(ids, meshes):
         spec = syms.get(oid, SymmetrySpec())
         dst = model_path(out_dir, oid)
         save_ply(m, dst)
         info = compute_model_info(m, spec.discrete, spec.continuous)
         infos[oid] = info
         resid = symmetry_residual(m, spec) if (spec.discrete or spec.continuous) else None
-        records.append(ImportedModel(oid, str(p), dst, info, float(s), resid))
+        if warn is not None:
+            warn = f"warning: {p}: diameter {_mm(info.diameter)} mm is outside the plausible " \
+                   f"{PLAUSIBLE_DIAMETER_MM[0]:g}-{PLAUSIBLE_DIAMETER_MM[1]:,.0f} mm; kept as it is (--force)"
+        records.append(ImportedModel(oid, str(p), dst, info, float(s), resid, warn))
     save_models_info(info_path, infos)
     return records

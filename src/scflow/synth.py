@@ -12,6 +12,7 @@ import json
 import math
 import re
 import shutil
+import sys
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -71,6 +72,36 @@ def default_K(width: int, height: int) -> np.ndarray:
     """(3,3) intrinsics with a LINEMOD-like field of view (fx = 0.9 W) and the centre between pixels."""
     f = 0.9 * width
     return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+# An object smaller than this (px across) at the farthest synth distance is too small to learn from.
+MIN_OBJECT_PX = 10.0
+
+
+def fit_warnings(diameters: dict[int, float], K: np.ndarray, width: int, height: int,
+                 z_range: tuple[float, float] = Z_RANGE_MM) -> list[str]:
+    """One line per object that cannot fit the synth camera distances: diameters {obj_id: mm}, K the
+    camera; an object is about fx * diameter / z pixels across at distance z. Warns when it is wider than
+    the frame (its shorter side) at the nearest distance, or under MIN_OBJECT_PX at the farthest: both
+    almost always mean the model is not in millimetres."""
+    f = float(min(K[0, 0], K[1, 1]))
+    near, far = float(z_range[0]), float(z_range[1])
+    side = min(int(width), int(height))
+    out = []
+    for o in sorted(diameters):
+        d = float(diameters[o])
+        big, small = f * d / near, f * d / far
+        if big > side:
+            out.append(f"warning: obj {o} (diameter {d:.4g} mm) is {big:.0f} px across at the nearest camera "
+                       f"distance ({near:g} mm; {small:.0f} px at {far:g} mm), more than the {width}x{height} "
+                       "frame: is its model in millimetres? (re-import it with `scflow models import --scale "
+                       "NAME=FACTOR`)")
+        elif small < MIN_OBJECT_PX:
+            out.append(f"warning: obj {o} (diameter {d:.4g} mm) is only {small:.1f} px across at the farthest "
+                       f"camera distance ({far:g} mm), under {MIN_OBJECT_PX:g} px on this {width}x{height} "
+                       "camera: is its model in millimetres? (re-import it with `scflow models import --scale "
+                       "NAME=FACTOR`)")
+    return out
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -431,12 +462,13 @@ def _prepare_out_dir(models_dir: Path, out_dir: Path, split: str, config: dict) 
 
 def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, seed: int = 0,
                objects_per_image: tuple[int, int] = (3, 6), width: int = 640, height: int = 480,
-               backgrounds_dir=None, progress: bool = True, backend: str = "gl") -> SynthSummary:
+               backgrounds_dir=None, progress: bool = True, backend: str = "gl", warn=None) -> SynthSummary:
     """Write (or resume) a BOP split `out_dir/split` of `n_images` synthetic images; -> SynthSummary.
 
     Images go to scenes 000000, 000001, ... of 1000 images each; test splits (name starting with "test")
     also get out_dir/test_targets_bop19.json. Memory stays flat in n_images; re-running with the same
-    arguments skips finished images (same bytes as an uninterrupted run).
+    arguments skips finished images (same bytes as an uninterrupted run). Objects that cannot fit the
+    camera distances (`fit_warnings`) are reported through `warn` (default: one line each on stderr).
     """
     from tqdm import tqdm
 
@@ -457,6 +489,11 @@ def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, s
     meshes = load_models(models_dir, sorted(infos))  # every object in models_info.json, each with its .ply
     backgrounds = ImageBackgrounds(backgrounds_dir) if backgrounds_dir else None
     K = default_K(width, height)
+    for msg in fit_warnings({int(o): float(i.diameter) for o, i in infos.items()}, K, width, height):
+        if warn is None:
+            print(msg, file=sys.stderr, flush=True)
+        else:
+            warn(msg)
     config = {"version": SYNTH_VERSION, "seed": int(seed), "objects_per_image": [lo, hi], "width": int(width),
               "height": int(height), "cam_K": K.reshape(9).tolist(), "obj_ids": sorted(int(o) for o in infos),
               "backgrounds": str(Path(backgrounds_dir).resolve()) if backgrounds_dir else None}
