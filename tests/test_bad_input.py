@@ -61,7 +61,7 @@ Every kind of bad input below must give a one-line typed error (scflow.errors.*)
 54  init CSV row for an image not in the split               scflow refine CLI                 exit 2, row
 55  checkpoint truncated                                     scflow refine CLI                 exit 2, names file
 56  checkpoint of another architecture                       scflow refine CLI                 exit 2
-57  checkpoint for other objects                             scflow refine CLI                 exit 2, names objects
+57  per-class checkpoint for other objects                   scflow refine CLI                 exit 2, names objects
 58  checkpoint that does not exist                           scflow refine CLI                 exit 2
 59  numeric CLI options out of range (--iters 0, ...)        scflow refine / demo CLI          exit 2, names option
 60  object in the CSV that is not in the models              scflow eval CLI                   exit 2, file:line
@@ -702,11 +702,27 @@ def test_56_other_architecture(ds, tmp_path, tiny_ckpt, capsys):
 
 
 def test_57_checkpoint_for_other_objects(ds, tmp_path, tiny_ckpt, capsys):
+    """A per-class checkpoint refuses an object it was not trained on; a class-agnostic one (tiny_ckpt) refines
+    it as a novel object, with a note."""
+    import torch
+
+    from scflow.checkpoint import save_checkpoint
+    from scflow.config import get_preset
+    from scflow.model.scflow import SCFlow
+
+    torch.manual_seed(0)
+    cfg, _ = get_preset("tiny", object_ids=(1,), class_agnostic=False)
+    per_class = tmp_path / "per_class"
+    save_checkpoint(per_class, SCFlow(cfg), cfg, {"object_ids": [1], "diameters": [54.0], "symmetric": [False]})
     save_ply(box_mesh(), ds / "models" / "obj_000009.ply")
     res = write_csv(tmp_path / "r.csv", [est_line(obj=9)])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tiny_ckpt,
-               "--device", "cpu", "--no-progress"], capsys, "9", "not trained")
+    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", per_class,
+               "--device", "cpu", "--no-progress"], capsys, "[9]", "not trained", "per-class")
     assert not (tmp_path / "o.csv").exists()
+    code, _, err = run_cli(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tiny_ckpt,
+                            "--device", "cpu", "--no-progress", "--iters", "1"], capsys)
+    assert code == 0 and "not trained on object(s) [9]; it is class-agnostic" in err, err
+    assert len(read_results_csv(tmp_path / "o.csv")) == 1
 
 
 def test_58_missing_checkpoint(ds, tmp_path, capsys):

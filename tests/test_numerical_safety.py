@@ -107,8 +107,7 @@ def test_network_with_exploding_pose_head_gives_finite_poses():
     torch.manual_seed(0)
     cfg, _ = get_preset("tiny", object_ids=(1,))
     model = SCFlow(cfg).eval()
-    if model.pose_head is None:
-        pytest.skip("tiny preset uses PnP, no regressor head")
+    assert cfg.pose == "regressor" and model.pose_head is not None  # the tiny preset regresses its poses
     with torch.no_grad():
         for p in model.pose_head.parameters():
             p.copy_(torch.randn_like(p) * 1e6)

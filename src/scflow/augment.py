@@ -1,4 +1,4 @@
-"""Augmentation of the real crop (method.md "Training"): background swap, HSV jitter, blur, Gaussian noise.
+"""Augmentation of the real crop (docs/method.md, "Training"): background swap, HSV jitter, blur, Gaussian noise.
 
 Each function takes the `numpy.random.Generator` it draws from, so a sample's augmentation is a pure
 function of its seed (exact resume). Images are float32 numpy arrays (S,S,3) RGB in [0,1]: the crops are

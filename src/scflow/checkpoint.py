@@ -44,8 +44,9 @@ class CheckpointMeta:
     sha256: str = ""
     path: str = ""
     extra: dict = field(default_factory=dict)
-    # A class-agnostic checkpoint meant for objects it was not trained on (`scflow train --novel-objects`);
-    # refinement then accepts any object id. JSONs written before the field existed read as False.
+    # A class-agnostic checkpoint meant for objects it was not trained on (`scflow train --novel-objects`).
+    # A record only: refinement accepts any object id on every class-agnostic checkpoint
+    # (Refiner.check_objects). JSONs written before the field existed read as False.
     novel_objects: bool = False
 
     def __getitem__(self, key: str) -> Any:

@@ -1,4 +1,4 @@
-"""Object-centred square crops (method.md step 1), shared by training and refinement.
+"""Object-centred square crops (docs/method.md, "Input: crop and render"), shared by training and refinement.
 
 A crop is an affine map M (B,3,3) from image pixel coordinates to crop pixel coordinates, both with pixel
 centres at integers. The square box [x0, x1] x [y0, y1] (continuous image coordinates, i.e. pixel edges)

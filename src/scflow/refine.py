@@ -1,4 +1,4 @@
-"""Test-time refinement with a trained SCFlow checkpoint (method.md steps 1-7).
+"""Test-time refinement with a trained SCFlow checkpoint (docs/method.md, "Test-time refinement").
 
 `Refiner.refine` takes images, intrinsics, object ids and initial poses of many instances (from one or many
 images), checks every instance (unusable ones pass through unchanged with a reason), and refines the rest
@@ -25,6 +25,9 @@ from scflow.errors import CheckpointError, InputError, ScflowError
 MIN_VISIBLE_AREA_PX = 100.0
 # Model points nearer than this (mm) to the camera plane make the projection (and the crop) meaningless.
 MIN_DEPTH_MM = 1.0
+# A trained object id whose mesh diameter differs from the checkpoint's record by more than this fraction
+# is probably another object given the same id (Refiner.check_objects warns).
+DIAMETER_TOLERANCE = 0.05
 
 
 @dataclass
@@ -230,6 +233,7 @@ class Refiner:
         self._points: dict[int, Tensor] = {}
         self._renderer = renderer
         self._registered: set[int] = set()
+        self._diameter_checked: set[int] = set()
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | os.PathLike = "demo", meshes=None, device="auto", **kw) -> "Refiner":
@@ -260,22 +264,56 @@ class Refiner:
 
     @property
     def novel_objects(self) -> bool:
-        """True when the checkpoint is class-agnostic AND marked for novel objects (CheckpointMeta.novel_objects,
-        set by `scflow train --novel-objects`)."""
-        if not self.class_agnostic or self.meta is None:
-            return False
-        return bool(self.meta.get("novel_objects", False))
+        """True when the checkpoint refines objects it was not trained on: every class-agnostic checkpoint
+        (one pose-head slot shared by all objects, so nothing in it depends on the object id). A per-class
+        checkpoint has one slot per trained object and refuses other ids. (CheckpointMeta.novel_objects,
+        set by `scflow train --novel-objects`, is only a record now: class-agnostic is enough.)"""
+        return self.class_agnostic
 
-    def check_objects(self, obj_ids: Sequence[int]) -> None:
-        """Raise CheckpointError naming the objects this checkpoint was not trained on (unless it is a
-        class-agnostic checkpoint meant for novel objects)."""
-        if self.novel_objects:
-            return
+    def trained_diameters(self) -> dict[int, float]:
+        """{obj_id: diameter mm} recorded in the checkpoint for the objects it was trained on ({} if none)."""
+        ids = self.meta.get("object_ids") if self.meta is not None else None
+        diams = self.meta.get("diameters") if self.meta is not None else None
+        if not ids or not diams or len(ids) != len(diams):
+            return {}
+        return {int(o): float(d) for o, d in zip(ids, diams)}
+
+    def check_objects(self, obj_ids: Sequence[int], warn: Callable[[str], None] | None = None) -> list[int]:
+        """Check that this checkpoint can refine obj_ids; -> the ids it was not trained on (refined as
+        novel objects by a class-agnostic checkpoint).
+
+        A per-class checkpoint raises CheckpointError naming ids it was not trained on. An id the checkpoint
+        was trained on whose mesh diameter differs by more than DIAMETER_TOLERANCE from the recorded one
+        (probably another object that reuses the id) is reported through `warn` (default: warnings.warn),
+        once per object and Refiner."""
+        ids = sorted({int(o) for o in obj_ids})
         known = set(self.object_ids)
-        missing = sorted({int(o) for o in obj_ids} - known)
-        if missing:
-            raise CheckpointError(self.name, f"not trained on object(s) {missing} (trained on {sorted(known)}); "
-                                  "use a checkpoint trained on them or a class-agnostic one for novel objects")
+        novel = [o for o in ids if o not in known]
+        if novel and not self.novel_objects:
+            raise CheckpointError(self.name, f"not trained on object(s) {novel} (trained on {sorted(known)}); "
+                                  "it is a per-class checkpoint (one pose head per trained object), which "
+                                  "cannot refine other objects: use a checkpoint trained on them, or a "
+                                  "class-agnostic one (such as the shipped demo refiner), which accepts any id")
+        recorded = self.trained_diameters()
+        for o in ids:
+            if o in self._diameter_checked or o not in recorded:
+                continue
+            self._diameter_checked.add(o)
+            d_ckpt, d_mesh = recorded[o], float(self.mesh(o).diameter)
+            if d_ckpt > 0 and abs(d_mesh - d_ckpt) > DIAMETER_TOLERANCE * d_ckpt:
+                then = ("as a class-agnostic checkpoint it still refines it, as a novel object"
+                        if self.class_agnostic else
+                        "its per-class pose head for this id learned that other object, so expect poor poses")
+                msg = (f"warning: obj {o}: the mesh given has diameter {d_mesh:.1f} mm but checkpoint {self.name} "
+                       f"was trained on an obj {o} of diameter {d_ckpt:.1f} mm "
+                       f"({100 * (d_mesh / d_ckpt - 1):+.0f}%): probably another object with the same id; {then}")
+                if warn is None:
+                    import warnings
+
+                    warnings.warn(msg, stacklevel=2)
+                else:
+                    warn(msg)
+        return novel
 
     def obj_index(self, obj_ids: Sequence[int]) -> Tensor:
         """(N,) long slot of each object in the model's head (0 for class-agnostic models)."""
@@ -498,7 +536,9 @@ def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = 
     `refiner.batch_size` instances). Returns (refined list in input order, summary dict). Each output row
     keeps its input score; `time` is the image's refinement time in seconds: the sum of its instances'
     shares of the wall time (crop, render, network, checks; not image loading), identical for all rows of
-    an image. Unusable rows are passed through unchanged and reported through `warn`, one line each.
+    an image. Unusable rows are passed through unchanged and reported through `warn`, one line each, as
+    are trained ids whose mesh diameter does not match the checkpoint (`Refiner.check_objects`);
+    summary["novel_objects"] lists the ids the checkpoint was not trained on.
     keep_iterations: also return summary["iter_poses"] {row: (iters*cycles,4,4) numpy} and
     summary["confidence"] {row: float}."""
     from dataclasses import replace
@@ -509,7 +549,7 @@ def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = 
     by_image: dict[tuple[int, int], list[int]] = {}
     for i, e in enumerate(estimates):
         by_image.setdefault((int(e.scene_id), int(e.im_id)), []).append(i)
-    refiner.check_objects([e.obj_id for e in estimates])
+    novel = refiner.check_objects([e.obj_id for e in estimates], warn=warn)
     keys = list(by_image)
     scenes = set(split.scene_ids)
     known = {s: set(split.image_ids(s)) for s in sorted({k[0] for k in keys}) if s in scenes}
@@ -567,7 +607,8 @@ def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = 
             out[r] = replace(out[r], time=image_time.get(key, 0.0))
     summary = {"instances": len(estimates), "images": len(by_image), "refined": len(estimates) - n_pass,
                "passed_through": n_pass, "seconds": sum(image_time.values()), "stages_s": stage,
-               "ms_per_object": 1000.0 * sum(image_time.values()) / max(1, len(estimates) - n_pass)}
+               "ms_per_object": 1000.0 * sum(image_time.values()) / max(1, len(estimates) - n_pass),
+               "novel_objects": novel}
     if keep_iterations:
         summary["iter_poses"], summary["confidence"] = iter_poses, confidence
     return out, summary

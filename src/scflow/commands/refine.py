@@ -13,7 +13,14 @@ import argparse
 HELP = "refine initial poses (BOP19 CSV from any method) on a BOP split; writes a BOP19 CSV"
 
 
-EPILOG = """Output: one row per input row, in input order. The score is the input row's score, unchanged
+EPILOG = """Objects: a class-agnostic checkpoint (scflow train's default; the shipped demo refiner) has one
+pose head for all objects and refines any object id, also ids it was not trained on (one note line on
+stderr lists them). A per-class checkpoint (scflow train --model-set class_agnostic=false) refuses ids
+it was not trained on (exit 2). An id the checkpoint WAS trained on whose mesh (in --models) differs in
+diameter by more than 5% from the checkpoint's record gets a warning naming the id and both diameters:
+probably your own object reusing the id of a trained one.
+
+Output: one row per input row, in input order. The score is the input row's score, unchanged
 (the refiner's confidence is not written, so a method's ranking is kept). time = the image's refinement
 time in seconds (its instances' share of the crop/render/network wall time, not image loading), the same
 on every row of the image. Rows whose initial pose is unusable (behind the camera, outside the image,
@@ -40,7 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init", metavar="INIT.csv", help="initial poses, BOP19 results CSV (required unless --merge)")
     p.add_argument("--out", required=True, metavar="OUT.csv", help="refined poses, BOP19 results CSV")
     p.add_argument("--checkpoint", default="demo", metavar="PATH|demo",
-                   help="checkpoint stem/.json/run folder, or a shipped name (default demo)")
+                   help="checkpoint stem/.json/run folder, or a shipped name (default demo); class-agnostic "
+                   "checkpoints refine any object id (see Objects below)")
     p.add_argument("--iters", type=int, default=None, help="iterations per cycle (default: the checkpoint's)")
     p.add_argument("--cycles", type=int, default=1, help="re-render at the refined pose and run again C times")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default auto)")
@@ -126,6 +134,10 @@ def run(args: argparse.Namespace) -> int:
                                           channels_last=getattr(args, "channels_last", False),
                                           compile=getattr(args, "compile", False))
         mine = [estimates[r] for r in rows] if spec is not None else estimates
+        novel = refiner.check_objects([e.obj_id for e in mine], warn=lambda m: print(m, file=sys.stderr))
+        if novel:
+            print(f"note: checkpoint {args.checkpoint} was not trained on object(s) {novel}; it is class-agnostic, "
+                  "so it refines them as novel objects", file=sys.stderr)
         refined, summary = refine_estimates(refiner, split, mine, progress=not args.no_progress,
                                             where=str(init), warn=sh.shard_warn(rows) if spec else None)
         write_results_csv(out_path, refined)
