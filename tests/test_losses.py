@@ -150,3 +150,53 @@ def test_sequence_loss_gradient_reaches_pose():
     total.backward()
     # d/dx of 10 * |x| / 100 at x = 5 is 0.1
     assert t.grad[0, 0].item() == pytest.approx(0.1, rel=1e-4)
+
+
+def _through_update(d: torch.Tensor, T_prev: torch.Tensor) -> torch.Tensor:
+    """The pose the network would produce from the translation update d = (dx, dy, dz), R unchanged."""
+    from scflow.geometry import apply_translation_update
+
+    t = apply_translation_update(T_prev[:, :3, 3], d, detach_z=True)
+    return make_pose(T_prev[:, :3, :3], t)
+
+
+def test_disentangled_gradients_through_the_update_match_closed_forms():
+    # Through the network's (dx, dy, dz) parametrisation (x = z.detach() (dx/10 + x0/z0), z = z0 exp(-dz)),
+    # with T0 = T_gt, the L1 disentangled loss is in closed form:
+    #   centring: z_g (|dx/10| + |dy/10|)       -> dL/ddx = z_g/10 sign(dx), no dz dependence
+    #   depth:    |z_g - z_p| (|rx| + |ry| + 1)  -> dL/ddz = sign(z_g - z_p) (|rx| + |ry| + 1) z_p,
+    # r = t_g / z_g the GT ray. Before the fix the centring term divided by a z with gradient and pushed dz
+    # with a sign set by the xy error; then dL/ddz differs from the depth term's alone.
+    pts = torch.randn(1, 200, 3, generator=torch.Generator().manual_seed(3)) * 30
+    tg = (30.0, -20.0, 900.0)
+    T_gt = _pose(t=tg)
+    for dx, dy, dz in ((0.2, -0.1, 0.05), (-0.3, 0.4, -0.08), (0.5, 0.1, 0.0001)):
+        d = torch.tensor([[dx, dy, dz]], dtype=torch.float64, requires_grad=True)
+        T = _through_update(d, T_gt.double())
+        disentangled_pose_loss(T, T_gt.double(), pts.double(), None, norm="l1").sum().backward()
+        z_p = tg[2] * math.exp(-dz)
+        ray = abs(tg[0] / tg[2]) + abs(tg[1] / tg[2]) + 1.0
+        assert d.grad[0, 0].item() == pytest.approx(tg[2] / 10 * math.copysign(1, dx), rel=1e-6)
+        assert d.grad[0, 1].item() == pytest.approx(tg[2] / 10 * math.copysign(1, dy), rel=1e-6)
+        assert d.grad[0, 2].item() == pytest.approx(math.copysign(1, tg[2] - z_p) * ray * z_p, rel=1e-6)
+
+
+def test_disentangled_l1_by_hand():
+    # L1 per point: a depth error of 30 mm along the ray (0,0,1) costs |dz| = 30 per point; an image-plane
+    # error of (6, 8) mm at the GT depth costs |6| + |8| = 14 (L2 would give 10); a rotation of a about z of
+    # points on a circle costs mean |dx| + |dy| = r * mean(|cos p - cos(p+a)| + |sin p - sin(p+a)|).
+    pts = torch.randn(1, 100, 3) * 10
+    T_gt = _pose(t=(0.0, 0.0, 1000.0))
+    assert disentangled_pose_loss(_pose(t=(0.0, 0.0, 1030.0)), T_gt, pts, None, norm="l1").item() == \
+        pytest.approx(30.0, rel=1e-5)
+    assert disentangled_pose_loss(_pose(t=(6.0, 8.0, 1000.0)), T_gt, pts, None, norm="l1").item() == \
+        pytest.approx(14.0, rel=1e-5)
+    assert disentangled_pose_loss(_pose(t=(6.0, 8.0, 1000.0)), T_gt, pts, None, norm="l2").item() == \
+        pytest.approx(10.0, rel=1e-5)
+    a, r = math.radians(20), 50.0
+    phi = torch.linspace(0, 2 * math.pi, 721)[:-1]
+    circle = torch.stack([r * torch.cos(phi), r * torch.sin(phi), torch.zeros_like(phi)], -1)[None]
+    R = axis_angle_to_matrix(torch.tensor([[0.0, 0.0, a]]))
+    want = r * ((torch.cos(phi) - torch.cos(phi + a)).abs() + (torch.sin(phi) - torch.sin(phi + a)).abs()).mean()
+    got = disentangled_pose_loss(make_pose(R, T_gt[:, :3, 3]), T_gt, circle, torch.tensor([2 * r]), norm="l1")
+    assert got.item() == pytest.approx(want.item() / (2 * r), rel=1e-4)

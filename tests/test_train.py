@@ -96,7 +96,7 @@ def test_samples_are_a_pure_function_of_seed_and_index(dataset_root):
 
 def test_sample_geometry_is_consistent(dataset_root):
     """The crop intrinsics, GT pose and visible mask agree: rendering at T_gt with K_crop covers the crop's
-    visible mask; the pseudo initial poses obey method.md's bounds."""
+    visible mask; the pseudo initial poses obey docs/method.md's bounds."""
     from torch.utils.data import default_collate
 
     from scflow.data import points_error, renderer_for
@@ -343,3 +343,63 @@ def test_init_from_another_variant_copies_the_shared_weights(dataset_root, tmp_p
     wide = dataclasses.replace(get_preset("tiny")[0], feat_dim=40, object_ids=cfg.object_ids)
     with pytest.raises(CheckpointError, match="feat_dim"):
         init_weights_from(SCFlow(wide), str(tmp_path / "src" / "last"), wide)
+
+
+# ------------------------------------------------------------------------------------------ validation
+def test_validation_in_the_loop_logs_both_protocols_keeps_best_and_survives_resume(dataset_root, tmp_path,
+                                                                                    one_thread):
+    from scflow import checkpoint as ckpt
+    from scflow.train import train
+    from scflow.validate import HeldOut
+
+    kw = dict(steps=8, val_data=str(dataset_root), val_split="test", val_every=3, val_n=6)
+    train(_opts(dataset_root, tmp_path / "v", stop_after=4, **kw))
+    train(_opts(dataset_root, tmp_path / "v", resume=True, **kw))
+    rows = list(csv.DictReader(open(tmp_path / "v" / "val.csv")))
+    assert [int(r["step"]) for r in rows] == [3, 6, 8]  # every 3 steps and at the end, once each
+    for proto in ("detector", "paper"):
+        for col in ("add01", "add01_0", "add_mm", "add_mm_0", "epe_px", "epe_px_0"):
+            v = float(rows[0][f"{proto}_{col}"])
+            assert math.isfinite(v) and v >= 0
+        # the held-out set is fixed: the initial-pose metrics are the same at every validation
+        assert len({r[f"{proto}_add_mm_0"] for r in rows}) == 1
+    # the paper's noise is larger than the detector's on the same crops
+    assert float(rows[0]["paper_add_mm_0"]) > float(rows[0]["detector_add_mm_0"])
+    # training CPU time accumulates across the resume (validation excluded) and the crops seen are counted
+    cpu = [float(r["cpu_s"]) for r in rows]
+    assert cpu == sorted(cpu) and cpu[0] > 0 and float(rows[-1]["val_cpu_s"]) > 0
+    assert [int(r["crops"]) for r in rows] == [6, 12, 16]
+    # best = the best row by detector ADD(-S)-0.1d, ties broken by the lower mean ADD(-S) (first such row)
+    best_row = max(rows, key=lambda r: (float(r["detector_add01"]), -float(r["detector_add_mm"])))
+    _, doc = ckpt.read_checkpoint_json(tmp_path / "v" / "best")
+    assert doc["step"] == int(best_row["step"])
+    # and its weights reproduce the logged validation numbers
+    net, mcfg, _ = ckpt.load_checkpoint(tmp_path / "v" / "best", "cpu")
+    from scflow.data import build_objects, open_sources, renderer_for
+
+    dss, _ = open_sources([dataset_root], "train")
+    objects, meshes = build_objects(dss, None, n_points=200)
+    from scflow.config import TrainConfig
+
+    held = HeldOut(str(dataset_root), "test", objects, mcfg.crop_size, TrainConfig(n_points=200), n=6)
+    res = held.evaluate(net, renderer_for(objects, meshes, "torch"), objects, mcfg, torch.device("cpu"))
+    assert res["detector_add_mm"] == pytest.approx(float(best_row["detector_add_mm"]), rel=1e-4)
+    last = json.loads((tmp_path / "v" / "last.json").read_text())
+    assert last["extra"]["cpu_s"] >= cpu[-1] - 1e-6 and last["extra"]["elapsed_s"] > 0
+
+
+def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypatch):
+    # `--init-from demo` means what `--checkpoint demo` means for refine, from any working directory.
+    from scflow.checkpoint import load_model_for_inference
+    from scflow.config import get_preset
+    from scflow.model.scflow import SCFlow
+    from scflow.train import init_weights_from
+
+    monkeypatch.chdir(tmp_path)
+    demo, _, _ = load_model_for_inference("demo")
+    mcfg, _ = get_preset("tiny", object_ids=(1,))
+    torch.manual_seed(0)
+    model = SCFlow(mcfg)
+    init_weights_from(model, "demo", mcfg)
+    want = demo.state_dict()
+    assert all(torch.equal(v, want[k]) for k, v in model.state_dict().items())

@@ -53,6 +53,7 @@ class ModelConfig:
     pose_fc_dims: tuple = (1024, 256)     # two FC layers after flattening
     pose_branches: str = "shared"         # authors: one trunk, two outputs (~8.2M total); paper text: "separate"
     detach_z: bool = True                 # authors: z detached in the x,y translation update
+    detach_mask: bool = False             # authors: the visibility mask enters the pose head with gradient
     pnp_reproj_px: float = 3.0
     pnp_iters: int = 100
     pnp_max_points: int = 1000
@@ -126,6 +127,11 @@ class TrainConfig:
     rot_std_deg: float = 15.0
     xy_std: float = 15.0                  # mm
     z_std: float = 50.0                   # mm
+    # Share of training samples whose pseudo-initial pose is drawn with the detector protocol's smaller
+    # noise (rot, xy, z std) instead: 0 = the paper's jitter only. The paper's tables refine a detector's
+    # poses, so training only at 15/15/50 spends the capacity on errors larger than those it will meet.
+    p_detector_noise: float = 0.0
+    detector_noise: tuple = (5.0, 5.0, 20.0)
     max_angle: float = 45.0               # deg, total angle of the pseudo-initial rotation noise
     max_t: float = 200.0                  # mm
     max_add: float = 1.0                  # reject pseudo-initial poses with ADD > max_add * diameter
@@ -144,6 +150,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         self.crop_scale = tuple(float(x) for x in self.crop_scale)
         self.hsv_jitter = tuple(float(x) for x in self.hsv_jitter)
+        self.detector_noise = tuple(float(x) for x in self.detector_noise)
+        if len(self.detector_noise) != 3:
+            raise InputError("config.detector_noise", f"needs 3 values (rot deg, xy mm, z mm), got {self.detector_noise}")
+        if not 0.0 <= self.p_detector_noise <= 1.0:
+            raise InputError("config.p_detector_noise", f"must be in [0, 1], got {self.p_detector_noise}")
         if self.pose_loss not in ("points", "disentangled"):
             raise InputError("config.pose_loss", f"must be 'points' or 'disentangled', got {self.pose_loss!r}")
         if self.pose_norm not in ("l1", "l2"):

@@ -1,4 +1,4 @@
-"""Training samples from BOP splits (method.md "Training"): one object crop per sample.
+"""Training samples from BOP splits (docs/method.md, "Training"): one object crop per sample.
 
 A sample is a pure function of (seed, global index k): which GT instance, the pseudo initial pose, the crop
 scale and the augmentation are all drawn from generators seeded by (seed, k). The training loop asks for
@@ -182,7 +182,10 @@ class CropDataset(torch.utils.data.Dataset):
                          torch.as_tensor(np.asarray(gt.t, np.float64)).reshape(1, 3))
         pts = self.points[oi].double()[None]
         diam = torch.tensor([self.objects.diameters[oi]], dtype=torch.float64)
-        T0 = perturb_pose(T_gt, tc.rot_std_deg, tc.xy_std, tc.z_std, tc.max_angle, tc.max_t, generator=g,
+        noise = (tc.rot_std_deg, tc.xy_std, tc.z_std)
+        if tc.p_detector_noise > 0 and rng.random() < tc.p_detector_noise:  # no draw at 0: old runs replay
+            noise = tuple(tc.detector_noise)
+        T0 = perturb_pose(T_gt, *noise, tc.max_angle, tc.max_t, generator=g,
                           points=pts, diameter=diam, max_add=tc.max_add)
         scale = float(rng.uniform(*tc.crop_scale)) if self.augment else float(tc.test_scale)
         ct = crop_transform(pts, T0, K, self.S, scale)

@@ -69,14 +69,18 @@ def disentangled_pose_loss(T_pred: Tensor, T_gt: Tensor, points: Tensor, diamete
     """Disentangled point loss (authors' choice) -> (B,): the sum of three point-matching terms, each
     replacing one part of the GT pose by the prediction:
     rotation (R_pred, t_gt; nearest-point matching for symmetric samples), image-plane centre
-    (R_gt, z_gt * [x_pred/z_pred, y_pred/z_pred, 1]) and depth (R_gt, z_pred * [x_gt/z_gt, y_gt/z_gt, 1]),
-    matching the (dx, dy, dz) parametrisation of geometry.apply_translation_update."""
+    (R_gt, z_gt * [x_pred/z_pred, y_pred/z_pred, 1], z_pred detached) and depth
+    (R_gt, z_pred * [x_gt/z_gt, y_gt/z_gt, 1]), matching the (dx, dy, dz) parametrisation of
+    geometry.apply_translation_update: the depth term's gradient reaches only z_pred, the centring term's
+    only x_pred, y_pred."""
     t_p, t_g = T_pred[:, :3, 3], T_gt[:, :3, 3]
     z_p, z_g = t_p[:, 2:3], t_g[:, 2:3]
     ones = torch.ones_like(z_p)
     P_gt = transform_points(T_gt, points)
     T_rot = _with_t(T_pred, t_g)
-    T_xy = _with_t(T_gt, z_g * torch.cat([t_p[:, :2] / z_p, ones], -1))
+    # The centring term divides by a detached z: otherwise the image-plane error leaks into dz with a sign
+    # set by the xy error (the authors build this term from a z without gradient too).
+    T_xy = _with_t(T_gt, z_g * torch.cat([t_p[:, :2] / z_p.detach(), ones], -1))
     T_z = _with_t(T_gt, z_p * torch.cat([t_g[:, :2] / z_g, ones], -1))
     loss = point_match_distance(P_gt, transform_points(T_rot, points), symmetric, norm)
     loss = loss + _point_dist(P_gt, transform_points(T_xy, points), norm).mean(-1)

@@ -23,7 +23,8 @@ import torch
 # TrainingError lives in errors; still importable from here
 from scflow.errors import CheckpointError, InputError, TrainingError
 
-METRIC_FIELDS = ["step", "loss", "lr", "add_mm", "add0_mm", "steps_per_s", "elapsed_s"]
+METRIC_FIELDS = ["step", "loss", "lr", "add_mm", "add0_mm", "steps_per_s", "elapsed_s", "cpu_s"]
+VAL_FIELDS = ["step", "crops", "elapsed_s", "cpu_s", "val_cpu_s"]
 
 
 @dataclass
@@ -57,6 +58,10 @@ class TrainOptions:
     # The checkpoint may be another ablation variant of the same architecture (lookup / pose / iterations
     # may differ): a pose head missing on either side is skipped, as the authors start from RAFT weights.
     novel_objects: bool = False           # mark the (class-agnostic) checkpoint for objects it never saw
+    val_data: str | None = None           # BOP dataset of the held-out validation crops (None: no validation)
+    val_split: str = "val"
+    val_every: int = 500                  # validate every N steps and at the end; keep `best` beside `last`
+    val_n: int = 256                      # held-out crops per protocol
 
 
 @dataclass
@@ -109,6 +114,25 @@ def one_cycle(optimizer: torch.optim.Optimizer, tc, steps: int):
     pct = min(max(float(tc.pct_start), 2.0 / total), 0.5)
     return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=tc.lr, total_steps=total, pct_start=pct,
                                                anneal_strategy="linear", cycle_momentum=False)
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process (all threads: torch, llvmpipe) plus its DataLoader workers, live or ended."""
+    import resource
+
+    total = time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime + \
+        resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
+    try:
+        import multiprocessing
+
+        tick = os.sysconf("SC_CLK_TCK")
+        for child in multiprocessing.active_children():
+            with open(f"/proc/{child.pid}/stat") as f:
+                parts = f.read().rsplit(")", 1)[1].split()
+            total += (int(parts[11]) + int(parts[12])) / tick  # utime, stime
+    except (OSError, ValueError, IndexError):
+        pass
+    return total
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -243,9 +267,27 @@ class MetricsLog:
             self.tb.close()
 
 
+class ValLog(MetricsLog):
+    """RUN/val.csv: one row per validation (VAL_FIELDS, then the protocols' metrics), same resume rule."""
+
+    def __init__(self, path: Path, start_step: int):
+        super().__init__(path, start_step)
+        if self.tb is not None:  # validation rows go to the CSV only; the losses' writer owns tb/
+            self.tb.close()
+            self.tb = None
+
+    def write(self, row: dict) -> None:
+        if self.w is None:
+            self.fields = VAL_FIELDS + sorted(k for k in row if k not in VAL_FIELDS)
+            self.w = csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
+            self.w.writeheader()
+        self.w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self.f.flush()
+
+
 # Fields that do not change the weights' shapes or meaning: an ablation variant may start from another's.
 _VARIANT_FIELDS = {"name", "lookup", "pose", "iters", "pnp_reproj_px", "pnp_iters", "pnp_max_points",
-                   "pnp_min_points"}
+                   "pnp_min_points", "detach_mask"}
 
 
 def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
@@ -257,7 +299,8 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     from scflow import checkpoint as ckpt
     from scflow.config import config_to_dict
 
-    net, src_cfg, _ = ckpt.load_checkpoint(path, "cpu")
+    # Same resolution as `scflow refine --checkpoint`: a stem, a .json, a run folder or a shipped name (demo).
+    net, src_cfg, _ = ckpt.load_model_for_inference(path, "cpu")
     a, b = config_to_dict(src_cfg)["model"], config_to_dict(mcfg)["model"]
     same = set(_VARIANT_FIELDS) | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
     diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
@@ -282,6 +325,7 @@ def train(opts: TrainOptions) -> TrainResult:
     from scflow import checkpoint as ckpt
     from scflow.data import CropDataset, build_index, build_objects, make_loader, open_sources, renderer_for
     from scflow.model.scflow import SCFlow
+    from scflow.validate import is_better
 
     if not opts.data:
         raise InputError("--data", "give at least one BOP dataset folder")
@@ -348,12 +392,44 @@ def train(opts: TrainOptions) -> TrainResult:
     meta = {"object_ids": objects.obj_ids, "diameters": objects.diameters, "symmetric": objects.symmetric,
             "train_config": dataclasses.asdict(tc), "novel_objects": novel}
     log = MetricsLog(out_dir / "metrics.csv", start) if dist.main else None
+    # Time and CPU spent accumulate across resumes, so a log says what a model cost.
+    prev = (doc or {}).get("extra", {}) if resuming else {}
+    base_elapsed, base_cpu = float(prev.get("elapsed_s", 0.0)), float(prev.get("cpu_s", 0.0))
+    val_cpu = float(prev.get("val_cpu_s", 0.0))
+    best = prev.get("best_val")
+    heldout = val_log = None
+    if opts.val_data and dist.main:
+        from scflow.validate import HeldOut
+
+        heldout = HeldOut(opts.val_data, opts.val_split, objects, mcfg.crop_size, tc, n=opts.val_n,
+                          min_visib=opts.min_visib)
+        val_log = ValLog(out_dir / "val.csv", start)
+    cpu0 = cpu_seconds()
+
+    def run_cpu() -> float:  # training CPU seconds of the whole run so far (validation excluded)
+        return base_cpu + cpu_seconds() - cpu0 - (val_cpu - float(prev.get("val_cpu_s", 0.0)))
+
+    def validate(step: int) -> None:
+        nonlocal val_cpu, best
+        c0 = cpu_seconds()
+        net = getattr(model, "module", model)
+        res = heldout.evaluate(net, renderer, objects, mcfg, dist.device)
+        val_cpu += cpu_seconds() - c0
+        row = {"step": step, "crops": step * tc.batch_size * dist.world,
+               "elapsed_s": base_elapsed + time.perf_counter() - t_start, "cpu_s": run_cpu(),
+               "val_cpu_s": val_cpu, **res}
+        val_log.write(row)
+        if is_better(res, best):
+            best = {**res, "step": step}
+            ckpt.save_checkpoint(out_dir / "best", model, mcfg, {**meta, "step": step}, None, None,
+                                 {"val": row, "val_data": f"{opts.val_data}/{opts.val_split}"})
 
     def save(step: int, extra_info: dict | None = None) -> None:
         if not dist.main:
             return
         extra = {"grad_scaler": scaler.state_dict() if scaler.is_enabled() else None,
-                 "world_size": dist.world, **(extra_info or {})}
+                 "world_size": dist.world, "elapsed_s": base_elapsed + time.perf_counter() - t_start,
+                 "cpu_s": run_cpu(), "val_cpu_s": val_cpu, "best_val": best, **(extra_info or {})}
         ckpt.save_checkpoint(stem, model, mcfg, {**meta, "step": step}, optimizer, scheduler, extra)
         if opts.snapshots:
             ckpt.save_checkpoint(out_dir / f"step_{step:07d}", model, mcfg, {**meta, "step": step}, None, None, extra)
@@ -410,9 +486,11 @@ def train(opts: TrainOptions) -> TrainResult:
                     comps = {k: v for k, v in avg.items() if k not in ("loss", "add_mm", "add0_mm")}
                     log.write({"step": done, "loss": avg["loss"], "lr": lr_used,
                                "add_mm": avg["add_mm"], "add0_mm": avg["add0_mm"],
-                               "steps_per_s": n_win / max(now - t_win, 1e-9), "elapsed_s": now - t_start,
-                               **comps})
+                               "steps_per_s": n_win / max(now - t_win, 1e-9),
+                               "elapsed_s": base_elapsed + now - t_start, "cpu_s": run_cpu(), **comps})
                     win, n_win, t_win = {}, 0, now
+            if heldout is not None and (done % max(opts.val_every, 1) == 0 or done == tc.steps):
+                validate(done)
             if (ckpt_every and done % ckpt_every == 0) or now - t_ckpt > 60.0 * opts.checkpoint_minutes \
                     or done == end:
                 save(done)
@@ -425,6 +503,8 @@ def train(opts: TrainOptions) -> TrainResult:
         bar.close()
         if log is not None:
             log.close()
+        if val_log is not None:
+            val_log.close()
         del it
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()

@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=None, help="peak learning rate of the OneCycle schedule")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a TrainConfig field, e.g. --set w_flow=1.0 --set w_mask=1.0 (repeatable)")
+    p.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a ModelConfig field of the preset, e.g. --model-set crop_size=96 (repeatable)")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from these weights (same model config) with a fresh optimiser and schedule")
     p.add_argument("--lookup", choices=("shape", "free"), default=None,
@@ -56,6 +58,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-visib", type=float, default=0.2, metavar="F", help="minimum visib_fract of a GT instance")
     p.add_argument("--log-every", type=int, default=None, metavar="N", help="metrics.csv row every N steps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--val-data", default=None, metavar="DATASET",
+                   help="validate on held-out crops of this BOP dataset (detector and paper protocols) every "
+                        "--val-every steps; logs RUN_DIR/val.csv and keeps RUN_DIR/best beside last")
+    p.add_argument("--val-split", default="val", help="split of --val-data (default val)")
+    p.add_argument("--val-every", type=int, default=500, metavar="N", help="validation interval in steps")
+    p.add_argument("--val-n", type=int, default=256, metavar="N", help="held-out crops per protocol (default 256)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 0:
         raise InputError("--workers", f"must be >= 0, got {args.workers}")
+    if args.val_every < 1 or args.val_n < 1:
+        raise InputError("--val-every/--val-n", f"must be >= 1, got {args.val_every} and {args.val_n}")
     if not 0.0 <= args.min_visib <= 1.0:
         raise InputError("--min-visib", f"must be in [0, 1], got {args.min_visib}")
     opts = TrainOptions(data=args.data, out=args.out, config=args.config, steps=args.steps,
@@ -74,9 +84,11 @@ def run(args: argparse.Namespace) -> int:
                         min_visib=args.min_visib, log_every=args.log_every, progress=not args.no_progress,
                         overrides={**_parse_sets(args.set), **({} if args.lr is None else {"lr": args.lr})},
                         init_from=args.init_from,
-                        model_overrides={k: v for k, v in (("lookup", args.lookup), ("pose", args.pose))
-                                         if v is not None},
-                        novel_objects=args.novel_objects)
+                        model_overrides={**_parse_sets(args.model_set, model=True),
+                                         **{k: v for k, v in (("lookup", args.lookup), ("pose", args.pose))
+                                            if v is not None}},
+                        novel_objects=args.novel_objects, val_data=args.val_data, val_split=args.val_split,
+                        val_every=args.val_every, val_n=args.val_n)
     res = train(opts)
     if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
         print(f"trained to step {res.step} in {res.seconds:.0f} s (last loss {res.last_loss:.4g}); "
@@ -84,20 +96,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_sets(items: list[str]) -> dict:
-    """--set KEY=VALUE pairs -> TrainConfig overrides, each value converted to the field's type."""
+def _parse_sets(items: list[str], model: bool = False) -> dict:
+    """--set (TrainConfig) or --model-set (ModelConfig) KEY=VALUE pairs -> overrides, each value converted
+    to the field's type."""
     import dataclasses
 
-    from scflow.config import TrainConfig
+    from scflow.config import ModelConfig, TrainConfig
     from scflow.errors import InputError
 
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    defaults = TrainConfig()
+    cls = ModelConfig if model else TrainConfig
+    flag = "--model-set" if model else "--set"
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    defaults = cls()
     out = {}
     for item in items:
         key, sep, raw = item.partition("=")
         if not sep or key not in fields:
-            raise InputError(f"--set {item}", f"expected KEY=VALUE with KEY one of {sorted(fields)}")
+            raise InputError(f"{flag} {item}", f"expected KEY=VALUE with KEY one of {sorted(fields)}")
         kind = type(getattr(defaults, key))
         try:
             if kind is bool:
@@ -105,10 +120,10 @@ def _parse_sets(items: list[str]) -> dict:
                     raise ValueError(raw)
                 val = raw.lower() in ("true", "1")
             elif kind is tuple:
-                val = tuple(float(x) for x in raw.split(","))
+                val = tuple((int if model else float)(x) for x in raw.split(",") if x)
             else:
                 val = kind(raw)
         except ValueError:
-            raise InputError(f"--set {item}", f"{key} needs a {kind.__name__} value, got {raw!r}") from None
+            raise InputError(f"{flag} {item}", f"{key} needs a {kind.__name__} value, got {raw!r}") from None
         out[key] = val
     return out

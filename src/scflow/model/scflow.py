@@ -179,7 +179,8 @@ class SCFlow(nn.Module):
             if self.pose_head is not None:
                 # The regressor sees the flow relative to the current pose (= delta for the shape lookup).
                 resid = flow - pif.detach()
-                m = None if mask_low is None else mask_low.detach()
+                # Authors: the pose loss also trains the mask branch through the head (detach_mask=False).
+                m = None if mask_low is None else (mask_low.detach() if cfg.detach_mask else mask_low)
                 rot6d, d = self.pose_head(h, resid, m, obj_index)
                 with _fp32_geometry(real):
                     T = apply_pose_update(T.detach(), rot6d.float(), d.float(), detach_z=cfg.detach_z)
