@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from scflow.bop.dataset import BopDataset
-    from scflow.demo import perturbed_initial_poses
+    from scflow.protocols import perturbed_initial_poses
     from scflow.eval.api import evaluate_detailed
     from scflow.hardware import describe
     from scflow.io_utils import write_json_atomic, write_text_atomic
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         args.data = str(demo_dataset_dir())
     ds = BopDataset(Path(args.data))
     split = ds.split(args.split)
-    init = perturbed_initial_poses(split, args.seed, ds.models_info)
+    init = perturbed_initial_poses(split, "paper", args.seed, ds.models_info)
     gts = [g for s in split.scene_ids for im in split.image_ids(s) for g in split.gt(s, im)]
     assert len(gts) == len(init)
     # translation noise in the camera frame, to state what "depth" and "direction" mean in mm

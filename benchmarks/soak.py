@@ -71,12 +71,12 @@ def repeated_split(root: Path, n_instances: int, seed: int = 0):
     from scflow.assets import demo_dataset_dir, demo_models_dir
     from scflow.bop.dataset import BopDataset
     from scflow.bop.scene import save_scene_camera
-    from scflow.demo import perturbed_initial_poses
+    from scflow.protocols import perturbed_initial_poses
 
     base_root = Path(demo_dataset_dir())
     base = BopDataset(base_root)
     split = base.split("test")
-    base_rows = perturbed_initial_poses(split, seed, base.models_info)
+    base_rows = perturbed_initial_poses(split, "paper", seed, base.models_info)
     by_image: dict[tuple[int, int], list] = {}
     for e in base_rows:
         by_image.setdefault((e.scene_id, e.im_id), []).append(e)
@@ -157,7 +157,7 @@ def soak_test(tmp: Path, args) -> dict:
     from scflow.assets import demo_dataset_dir, demo_models_dir
     from scflow.bop.dataset import BopDataset
     from scflow.bop.models import load_models_info
-    from scflow.demo import perturbed_initial_poses
+    from scflow.protocols import perturbed_initial_poses
     from scflow.refine import Refiner
 
     info = load_models_info(demo_models_dir() / "models_info.json")
@@ -165,7 +165,7 @@ def soak_test(tmp: Path, args) -> dict:
     ckpt = random_checkpoint(tmp / "ckpt" / f"{args.soak_preset}_soak", args.soak_preset, ids,
                              [float(info[o].diameter) for o in ids])
     split = BopDataset(demo_dataset_dir()).split("test")
-    rows = perturbed_initial_poses(split, 0)
+    rows = perturbed_initial_poses(split, "paper", 0)
     imgs = {(s, im): split.rgb(s, im) for s in split.scene_ids for im in split.image_ids(s)}
     cams = {k: np.asarray(split.camera(*k)[0], np.float64) for k in imgs}
     refiner = Refiner.from_checkpoint(ckpt, meshes=demo_models_dir(), device="cpu", iters=1, batch_size=1)

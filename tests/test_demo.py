@@ -92,7 +92,9 @@ def make_gt_dataset(root: Path, n_images=2):
 
 def test_demo_pipeline_writes_everything(tmp_path):
     from scflow.bop.results import read_results_csv
-    from scflow.demo import NOISE, run_demo
+    from scflow.bop.dataset import BopDataset
+    from scflow.demo import run_demo
+    from scflow.protocols import PROTOCOLS, perturbed_initial_poses
 
     make_gt_dataset(tmp_path / "ds")
     ckpt = save_tiny(tmp_path / "ck" / "tiny")
@@ -105,7 +107,8 @@ def test_demo_pipeline_writes_everything(tmp_path):
         assert (out / name).is_file(), name
     init, ref = read_results_csv(out / "init.csv"), read_results_csv(out / "refined.csv")
     assert len(init) == len(ref) == 3 and res["instances"] == 3 and res["figures"] == 2
-    # Initial poses are the GT perturbed with the paper noise: same seed -> same poses.
+    # Initial poses are the GT perturbed with the detector protocol's noise (the default since the
+    # protocols moved to scflow.protocols; it was the paper's noise before): same seed -> same poses.
     gt_t = np.stack([GOOD[0][:3, 3], GOOD[1][:3, 3], GOOD[2][:3, 3]])
     d = np.stack([e.t for e in init]) - gt_t
     assert np.all(np.abs(d) < 200) and np.abs(d).max() > 0.1
@@ -113,13 +116,43 @@ def test_demo_pipeline_writes_everything(tmp_path):
                      dataset_dir=tmp_path / "ds", progress=False, log=logs.append)
     assert np.array_equal(np.stack([e.t for e in read_results_csv(tmp_path / "out2" / "init.csv")]),
                           np.stack([e.t for e in init]))
-    assert NOISE == {"rot_std_deg": 15.0, "xy_std": 15.0, "z_std": 50.0}
+    ds = BopDataset(tmp_path / "ds")
+    expect = perturbed_initial_poses(ds.split("test"), "detector", 0, ds.models_info)
+    assert np.array_equal(np.stack([e.t for e in expect]), np.stack([e.t for e in init]))
+    paper = perturbed_initial_poses(ds.split("test"), "paper", 0, ds.models_info)
+    assert not np.allclose(np.stack([e.t for e in paper]), np.stack([e.t for e in init]))
+    summary = json.loads((out / "summary.json").read_text())
+    assert res["protocol"] == summary["protocol"] == "detector"
+    assert summary["noise"] == {"rot_std_deg": 5.0, "xy_std_mm": 5.0, "z_std_mm": 20.0}
+    assert PROTOCOLS["detector"] == (5.0, 5.0, 20.0) and PROTOCOLS["paper"] == (15.0, 15.0, 50.0)
+    assert "detector noise" in res["table"].splitlines()[-1]
     rep = json.loads((out / "report_refined.json").read_text())
     assert 0.0 <= rep["overall"]["add_0.1d"] <= 1.0
     table = res["table"].splitlines()
     assert table[0].split()[:1] == ["poses"] and table[1].startswith("initial") and table[2].startswith("refined")
     assert f"{res['ms_per_object']:.1f}" in table[2]
     assert again["figures"] == 0
+
+
+def test_demo_init_noise_option(tmp_path, monkeypatch, capsys):
+    """`scflow demo --init-noise` reaches run_demo(protocol=...); detector by default; bad names exit 2."""
+    import scflow.demo
+    from scflow.cli import main
+
+    seen = []
+    monkeypatch.setattr(scflow.demo, "run_demo", lambda *a, **kw: seen.append(kw["protocol"]) or {})
+    assert main(["demo", "--out", str(tmp_path / "a")]) == 0
+    assert main(["demo", "--out", str(tmp_path / "b"), "--init-noise", "paper"]) == 0
+    assert seen == ["detector", "paper"]
+    with pytest.raises(SystemExit) as e:
+        main(["demo", "--init-noise", "nope"])
+    assert e.value.code == 2 and "--init-noise" in capsys.readouterr().err
+    monkeypatch.undo()
+    from scflow.errors import InputError
+
+    with pytest.raises(InputError, match="protocol"):
+        scflow.demo.run_demo(tmp_path / "c", protocol="nope", log=lambda m: None)
+    assert not (tmp_path / "c").exists()
 
 
 @pytest.mark.skipif(not (ASSETS / "demo_refiner.safetensors").is_file() or not os.environ.get("SCFLOW_SLOW_TESTS"),
@@ -129,6 +162,13 @@ def test_full_demo_cli(tmp_path):
 
     assert main(["demo", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
-    assert s["images"] == 20 and s["figures"] == 20
-    assert s["refined"]["add_0.1d"] > s["initial"]["add_0.1d"]
+    assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector"
+    # The default (detector) noise: the under-trained demo refiner raises AR but not ADD(-S)-0.1d
+    # (measured 0.580 -> 0.632 and 34.6% -> 34.6%); it must at least not lose ADD(-S)-0.1d.
+    assert s["refined"]["ar"] > s["initial"]["ar"]
+    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] - 0.01
     assert s["wall_s"] < 120
+    # The paper's noise, where the README's demo numbers were measured: ADD(-S)-0.1d rises.
+    assert main(["demo", "--out", str(tmp_path / "p"), "--no-progress", "--no-figures", "--init-noise", "paper"]) == 0
+    s = json.loads((tmp_path / "p" / "summary.json").read_text())
+    assert s["protocol"] == "paper" and s["refined"]["add_0.1d"] > s["initial"]["add_0.1d"]

@@ -13,9 +13,11 @@ COMMANDS = {
     "models": "scflow.commands.models",
     "synth": "scflow.commands.synth",
     "train": "scflow.commands.train",
+    "pretrain-flow": "scflow.commands.pretrain_flow",
     "refine": "scflow.commands.refine",
     "eval": "scflow.commands.eval",
     "demo": "scflow.commands.demo",
+    "perturb": "scflow.commands.perturb",
 }
 
 

@@ -1,7 +1,8 @@
 """The out-of-the-box demo: perturb the GT of the shipped demo test split, refine, evaluate, draw.
 
-`run_demo()` builds (or reuses) the 20-image demo split, makes initial poses with the paper's training
-noise (Euler angles N(0, 15 deg) each, x/y N(0, 15 mm), z N(0, 50 mm), fixed seed), refines them with the
+`run_demo()` builds (or reuses) the 20-image demo split, makes initial poses with the noise of an
+evaluation protocol (`scflow.protocols`; default `detector`: Euler angles N(0, 5 deg) each, x/y N(0, 5 mm),
+z N(0, 20 mm); `paper`: the paper's training noise 15 deg / 15 / 15 / 50 mm; fixed seed), refines them with the
 demo checkpoint, evaluates initial and refined poses with `eval.api.evaluate`, and writes to `out_dir`:
 init.csv, refined.csv, report_init.json, report_refined.json, summary.json and one PNG per image
 (contours at the initial pose in red and at the refined pose in green, plus per-iteration strips).
@@ -15,41 +16,21 @@ from typing import Callable
 import numpy as np
 import torch
 
+# Kept importable from here for older callers; it lives in scflow.protocols (signature
+# (split, protocol, seed, models_info): an old positional seed is refused there as an unknown protocol).
+from scflow.protocols import perturbed_initial_poses  # noqa: F401
+
 DEMO_SEED = 0
-NOISE = {"rot_std_deg": 15.0, "xy_std": 15.0, "z_std": 50.0}
+DEMO_PROTOCOL = "detector"
 
 
-def perturbed_initial_poses(split, seed: int = DEMO_SEED, models_info=None) -> list:
-    """One `PoseEstimate` (score 1, time -1) per GT instance of the split, the GT perturbed with the
-    paper's noise; deterministic for a seed. With models_info the ADD <= 1 diameter rejection applies
-    (points = the model's bounding-box corners, a cheap stand-in for the surface)."""
-    from scflow.bop.results import PoseEstimate
-    from scflow.geometry import make_pose, perturb_pose
+def describe_protocol(name: str) -> str:
+    """One line saying how the initial poses were made, e.g. for the demo's table."""
+    from scflow.protocols import protocol_noise
 
-    rows, Ts = [], []
-    for s in split.scene_ids:
-        for im in split.image_ids(s):
-            for g in split.gt(s, im):
-                rows.append((s, im, int(g.obj_id)))
-                Ts.append(make_pose(torch.as_tensor(g.R, dtype=torch.float64)[None],
-                                    torch.as_tensor(g.t, dtype=torch.float64).reshape(1, 3))[0])
-    if not rows:
-        return []
-    T = torch.stack(Ts)
-    points = diam = None
-    if models_info:
-        corners = []
-        for _, _, o in rows:
-            mi = models_info[o]
-            lo, size = np.asarray(mi.min, dtype=np.float64), np.asarray(mi.size, dtype=np.float64)
-            c = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=np.float64)
-            corners.append(lo + c * size)
-        points = torch.as_tensor(np.stack(corners))
-        diam = torch.tensor([float(models_info[o].diameter) for _, _, o in rows], dtype=torch.float64)
-    g = torch.Generator().manual_seed(int(seed))
-    T0 = perturb_pose(T, generator=g, points=points, diameter=diam, **NOISE).numpy()
-    return [PoseEstimate(s, im, o, 1.0, T0[i, :3, :3].copy(), T0[i, :3, 3].copy(), -1.0)
-            for i, (s, im, o) in enumerate(rows)]
+    rot, xy, z = protocol_noise(name)
+    return (f"initial poses: GT + {name} noise (Euler N(0,{rot:g} deg) each, x/y N(0,{xy:g} mm), "
+            f"z N(0,{z:g} mm))")
 
 
 def _metric(report: dict, *names: str) -> float | None:
@@ -63,8 +44,9 @@ def _metric(report: dict, *names: str) -> float | None:
     return None
 
 
-def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float) -> str:
-    """The demo's short result table: ADD(-S)-0.1d (%), AR and ms per object for initial/refined poses."""
+def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: str | None = None) -> str:
+    """The demo's short result table: ADD(-S)-0.1d (%), AR and ms per object for initial/refined poses,
+    and (with `protocol`) a last line naming the noise of the initial poses."""
     def pct(v):
         return "   n/a" if v is None else f"{100 * v:6.1f}"
 
@@ -76,25 +58,31 @@ def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float) -> str:
         add = _metric(rep, "add_0.1d", "add(-s)_0.1d", "adds_0.1d", "add-s_0.1d")
         lines.append(f"{name:10s} {pct(add):>15s} {ar(_metric(rep, 'ar', 'AR', 'bop19_average_recall')):>7s} "
                      f"{'-' if ms is None else f'{ms:.1f}':>10s}")
+    if protocol is not None:
+        lines.append(describe_protocol(protocol))
     return "\n".join(lines)
 
 
 def run_demo(out_dir: str | os.PathLike = "scflow_demo", checkpoint: str = "demo", device: str = "auto",
              seed: int = DEMO_SEED, iters: int | None = None, cycles: int = 1, figures: bool = True,
              progress: bool = True, log: Callable[[str], None] = print,
-             dataset_dir: str | os.PathLike | None = None, split_name: str = "test") -> dict:
+             dataset_dir: str | os.PathLike | None = None, split_name: str = "test",
+             protocol: str = DEMO_PROTOCOL) -> dict:
     """Run the demo end to end; returns a summary dict (also written as summary.json).
 
-    dataset_dir: a BOP dataset with GT to run on instead of the demo split (built on first use)."""
+    dataset_dir: a BOP dataset with GT to run on instead of the demo split (built on first use).
+    protocol: the initial-pose noise, a name of `scflow.protocols.PROTOCOLS` ("detector" or "paper")."""
     import time
 
     from scflow.bop.dataset import BopDataset
     from scflow.bop.results import write_results_csv
     from scflow.eval.api import evaluate
     from scflow.io_utils import write_json_atomic
+    from scflow.protocols import protocol_noise
     from scflow.refine import Refiner, refine_estimates
 
     t_start = time.perf_counter()
+    noise = protocol_noise(protocol)  # an unknown name fails before any work
     # The checkpoint first: a missing one fails before the dataset build and before any output.
     if dataset_dir is None:
         from scflow.assets import demo_dataset_dir, demo_models_dir
@@ -112,7 +100,7 @@ def run_demo(out_dir: str | os.PathLike = "scflow_demo", checkpoint: str = "demo
         info = dataset.models_info
     except Exception:  # the rejection test is a nicety; the noise itself does not need models_info
         info = None
-    init = perturbed_initial_poses(split, seed, info)
+    init = perturbed_initial_poses(split, protocol, seed, info)
     write_results_csv(out / "init.csv", init)
     refined, summary = refine_estimates(refiner, split, init, progress=progress, where=str(out / "init.csv"),
                                         warn=log, keep_iterations=figures)
@@ -122,8 +110,9 @@ def run_demo(out_dir: str | os.PathLike = "scflow_demo", checkpoint: str = "demo
     n_fig = 0
     if figures:
         n_fig = write_figures(out, refiner, split, init, refined, summary["iter_poses"])
-    table = format_table(rep_init, rep_ref, summary["ms_per_object"])
+    table = format_table(rep_init, rep_ref, summary["ms_per_object"], protocol)
     result = {"dataset": str(root), "checkpoint": refiner.name, "device": str(refiner.device),
+              "protocol": protocol, "noise": {"rot_std_deg": noise[0], "xy_std_mm": noise[1], "z_std_mm": noise[2]},
               "seed": int(seed), "instances": summary["instances"], "images": summary["images"],
               "passed_through": summary["passed_through"], "ms_per_object": summary["ms_per_object"],
               "stages_s": summary["stages_s"], "iters": refiner.iters, "cycles": refiner.cycles,

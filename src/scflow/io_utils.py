@@ -55,3 +55,26 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, fsync: bool = True)
 
 def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
     write_text_atomic(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")
+
+
+def check_output_file(path: str | os.PathLike) -> Path:
+    """Fail early, before any work, when a file cannot be written at `path` -> the path.
+
+    Raises InputError naming the path when it is an existing directory, when the nearest existing
+    ancestor is not a directory (a file in the way), or when that ancestor is not writable (the missing
+    folders in between are created by the atomic writer later)."""
+    from scflow.errors import InputError
+
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(p, "is a directory; give a file path")
+    parent = p.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(p, f"cannot create it: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(p, f"cannot create it: {parent} is not writable")
+    return p

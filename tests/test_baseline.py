@@ -1,0 +1,90 @@
+"""benchmarks/baselines/dis_pnp.py, the learning-free DIS-flow + RANSAC-PnP baseline."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "baselines" / "dis_pnp.py"
+spec = importlib.util.spec_from_file_location("dis_pnp", SCRIPT)
+dp = importlib.util.module_from_spec(spec)
+sys.modules["dis_pnp"] = dp  # dataclasses look the module up by name
+spec.loader.exec_module(dp)
+
+
+def test_correspondences_map_crop_pixels_back_to_the_image():
+    """Zero flow: crop pixel (v, u) -> unmap((u, v)); a flow of (du, dv) crop px moves it by M^-1's scale."""
+    from scflow.crop import crop_transform, unmap_points
+
+    pts = torch.tensor([[[-50.0, -30, 0], [50, 30, 10]]], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)[None]
+    T[0, :3, 3] = torch.tensor([10.0, -5, 600])
+    K = torch.tensor([[[600.0, 0, 320], [0, 600, 240], [0, 0, 1]]], dtype=torch.float64)
+    ct = crop_transform(pts, T, K, 32, scale=1.2)
+    mask = np.zeros((32, 32), bool)
+    mask[3, 7] = mask[20, 11] = True
+    X = np.zeros((32, 32, 3))
+    X[3, 7], X[20, 11] = (1, 2, 3), (4, 5, 6)
+    flow = np.zeros((32, 32, 2), np.float32)
+    p3, p2 = dp.flow_correspondences(flow, X, mask, ct.M[0].numpy())
+    want = unmap_points(torch.tensor([[[7.0, 3.0], [11.0, 20.0]]], dtype=torch.float64), ct.M)[0].numpy()
+    assert np.allclose(p3, [[1, 2, 3], [4, 5, 6]]) and np.allclose(p2, want, atol=1e-9)
+    flow[3, 7] = (2.0, -1.0)
+    _, p2b = dp.flow_correspondences(flow, X, mask, ct.M[0].numpy())
+    s = 1.0 / float(ct.M[0, 0, 0])  # image px per crop px
+    assert np.allclose(p2b[0] - p2[0], [2.0 * s, -1.0 * s]) and np.allclose(p2b[1], p2[1])
+
+
+def test_baseline_lowers_the_median_add_on_the_demo_split():
+    """Detector-protocol initial poses (seed 0) of the first 6 images of the shipped demo split (27
+    instances): after 3 render-flow-PnP rounds the median ADD(-S)/diameter is lower and the share under
+    0.1 diameter is not (measured 0.100 -> 0.072 and 0.52 -> 0.52; over the whole split 0.125 -> 0.070 and
+    0.35 -> 0.55). At this size the median is not guaranteed to drop for every draw: seed 1 on the first
+    10 images gives 0.140 -> 0.150 (share 0.33 -> 0.43); DIS flow is only a few px accurate on these small,
+    weakly textured objects (see the script's docstring)."""
+    from scflow.assets import demo_dataset_dir
+    from scflow.bop.dataset import BopDataset
+    from scflow.eval.metrics import add_s
+    from scflow.protocols import perturbed_initial_poses
+
+    ds = BopDataset(demo_dataset_dir())
+    split = ds.split("test")
+    info = ds.models_info
+    init = perturbed_initial_poses(split, "detector", 0, info)
+    gts = [g for s in split.scene_ids for im in split.image_ids(s) for g in split.gt(s, im)]
+    images = sorted({(e.scene_id, e.im_id) for e in init})[:6]
+    rows = [i for i, e in enumerate(init) if (e.scene_id, e.im_id) in images]
+    sub = [init[i] for i in rows]
+    refined, summary = dp.refine_estimates(split, ds.models_dir, sub, dp.Params(iters=3), log=lambda m: None)
+    assert summary["instances"] == len(sub) >= 20 and summary["passed_through"] == 0
+    assert summary["pnp_updates"] > 0 and summary["ms_per_object"] > 0
+    assert all(r.time > 0 and (r.scene_id, r.im_id, r.obj_id) == (e.scene_id, e.im_id, e.obj_id)
+               for r, e in zip(refined, sub))
+    from scflow.eval.api import load_object_models
+
+    models = load_object_models(Path(ds.models_dir), info, {e.obj_id for e in sub})
+
+    def err(e, g):
+        m = models[e.obj_id]
+        return add_s(e.R, e.t, g.R, np.asarray(g.t).reshape(3, 1), m.pts, m.symmetric) / info[e.obj_id].diameter
+
+    e0 = np.array([err(init[i], gts[i]) for i in rows])
+    e1 = np.array([err(r, gts[i]) for r, i in zip(refined, rows)])
+    assert np.median(e1) < np.median(e0), (np.median(e0), np.median(e1))
+    assert np.mean(e1 < 0.1) >= np.mean(e0 < 0.1), (np.mean(e0 < 0.1), np.mean(e1 < 0.1))
+
+
+def test_refine_command_rejects_a_directory_as_output(tmp_path, capsys):
+    (tmp_path / "d").mkdir()
+    assert dp.main(["refine", str(tmp_path), "--init", "x.csv", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(tmp_path / "d") in err[0]
+
+
+@pytest.mark.parametrize("variant", sorted(dp.VARIANTS))
+def test_variants_are_params_fields(variant):
+    dp.Params(**dp.VARIANTS[variant])
