@@ -782,3 +782,25 @@ def test_written_results_cannot_hold_nan(tmp_path):
     raises_naming(InputError, lambda: write_results_csv(tmp_path / "x.csv", [e]), "x.csv", "estimate 0", "nan")
     assert not (tmp_path / "x.csv").exists()
     assert math.isfinite(read_results_csv(write_csv(tmp_path / "y.csv", [est_line()]))[0].time)
+
+
+def test_refine_and_eval_refuse_an_output_path_that_is_a_directory_before_any_work(tmp_path, capsys):
+    # `scflow refine ... --out DIR` used to run the whole refinement and then die with an IsADirectoryError
+    # traceback; now both commands check their output paths first and exit 2 naming the path.
+    from scflow.assets import demo_dataset_dir
+    from scflow.cli import main
+
+    ds = demo_dataset_dir()
+    init = tmp_path / "init.csv"
+    assert main(["perturb", str(ds), "--split", "test", "--out", str(init), "--seed", "1"]) == 0
+    busy = tmp_path / "a_folder"
+    busy.mkdir()
+    capsys.readouterr()
+    assert main(["refine", str(ds), "--split", "test", "--init", str(init), "--out", str(busy),
+                 "--checkpoint", "demo", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "a_folder" in err and "is a directory" in err and len(err.strip().splitlines()) == 1
+    assert main(["eval", str(ds), "--split", "test", "--results", str(init), "--out", str(busy)]) == 2
+    assert main(["eval", str(ds), "--split", "test", "--results", str(init), "--out", str(tmp_path / "r.json"),
+                 "--errors", str(busy)]) == 2
+    assert not (tmp_path / "r.json").exists()

@@ -38,12 +38,16 @@ def run(args: argparse.Namespace) -> int:
 
     from scflow.errors import InputError
     from scflow.eval.api import evaluate
+    from scflow.io_utils import check_output_file
 
     root = Path(args.dataset)
     if not root.is_dir():
         raise InputError(root, "dataset folder not found")
     if not Path(args.results).is_file():
         raise InputError(args.results, "results file not found")
+    for out in (args.out, args.errors):  # before the work, not after it
+        if out is not None:
+            check_output_file(out)
     sym = None
     if args.symmetric_obj_ids is not None:
         try:

@@ -91,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     from scflow.bop.dataset import BopDataset
     from scflow.bop.results import read_results_csv, write_results_csv
     from scflow.errors import InputError
+    from scflow.io_utils import check_output_file
     from scflow.refine import Refiner, refine_estimates
     from scflow import shard as sh
 
@@ -119,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
     estimates = read_results_csv(init)
     rows = sh.shard_rows(estimates, spec)
     out_path = sh.shard_path(args.out, spec) if spec is not None and spec.launched else Path(args.out)
+    check_output_file(out_path)  # before the work: a directory or unwritable path must not cost a whole run
     dataset = BopDataset(root)
     split = dataset.split(args.split)
     models = Path(args.models) if args.models else Path(dataset.models_dir)
