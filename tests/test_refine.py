@@ -274,11 +274,14 @@ def demo_synthetic_errors():
     return add(T0), add(res.poses)
 
 
-def test_demo_checkpoint_halves_the_median_pose_error(demo_synthetic_errors):
-    """Measured: median ADD/d 0.378 -> 0.177 (x0.47); a random or identity network does not move it
-    (tests/test_refine_accuracy.py has the demo split and the bugs this kind of test catches)."""
+def test_demo_checkpoint_cuts_the_median_pose_error_under_the_paper_noise(demo_synthetic_errors):
+    """Measured (1 cycle): median ADD/d 0.378 -> 0.292 (x0.77) with the checkpoint shipped on 2026-12-18,
+    fine-tuned with half of its pseudo-initial poses at the detector protocol's smaller noise (the one
+    before, trained at the paper's noise only, gave x0.47 here but made detector-level poses worse); a random
+    or identity network does not move it (tests/test_refine_accuracy.py has the demo split and the bugs this
+    kind of test catches)."""
     before, after = demo_synthetic_errors
-    assert float(after.median()) < 0.6 * float(before.median()), (float(before.median()), float(after.median()))
+    assert float(after.median()) < 0.85 * float(before.median()), (float(before.median()), float(after.median()))
 
 
 @pytest.mark.xfail(strict=True, reason="the shipped demo checkpoint is under-trained (CPU budget; see "

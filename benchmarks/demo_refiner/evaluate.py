@@ -1,7 +1,9 @@
-"""Accuracy of a refiner checkpoint on a held-out synthetic split of the demo objects.
+"""Accuracy of a refiner checkpoint on a held-out synthetic split of the demo objects, under both protocols.
 
-Initial poses: the GT perturbed with the paper's noise (Euler N(0,15 deg) each, xy N(0,15 mm), z N(0,50 mm),
-fixed seed). Refined with 1..C cycles, evaluated with scflow's BOP evaluator (ADD(-S)-0.1d, BOP AR).
+Initial poses: the GT perturbed under each evaluation protocol (scflow/protocols.py; `detector`: Euler
+N(0,5 deg) each, xy N(0,5 mm), z N(0,20 mm); `paper`: 15 deg / 15 / 15 / 50 mm), fixed seed. Refined with
+1..C cycles, evaluated with scflow's BOP evaluator (ADD(-S)-0.1d, BOP AR). The learning-free baseline's
+results on the same split and seed (benchmarks/baselines/results.json, when present) go in the same table.
 Also plots the training log (loss and the last-iteration point error on training crops).
 
     python benchmarks/demo_refiner/evaluate.py --checkpoint runs/demo_cpu --data /work/data/demo_synth \
@@ -65,6 +67,24 @@ def plot_training(metrics_csv: Path, out_png: Path) -> dict:
             "train_add_mm_last10pct": sum(add[-k:]) / k, "train_add0_mm_last10pct": sum(add0[-k:]) / k}
 
 
+def baseline_rows(path: Path, split: str, seed: int) -> dict[str, list[dict]]:
+    """The learning-free baseline's rows per protocol from its results.json (benchmarks/baselines/dis_pnp.py),
+    when it was run on the same split and noise seed; {} otherwise."""
+    if not path.is_file():
+        return {}
+    doc = json.loads(path.read_text())
+    if doc.get("split") not in (None, split) or int(doc.get("seed", seed)) != int(seed):
+        return {}
+    out: dict[str, list[dict]] = {}
+    for r in doc.get("runs", []):
+        if r.get("variant", "robust") != "robust":  # the default variant; results.md has the others
+            continue
+        out.setdefault(r["protocol"], []).append({
+            "iters": r["params"]["iters"], "initial_add": r["initial"]["add_0.1d"], "refined_add": r["refined"]["add_0.1d"],
+            "initial_ar": r["initial"]["ar"], "refined_ar": r["refined"]["ar"], "ms_per_object": r["ms_per_object"]})
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True)
@@ -77,24 +97,30 @@ def main(argv=None) -> int:
     ap.add_argument("--metrics", default=None, help="training metrics.csv (default: CHECKPOINT/metrics.csv)")
     ap.add_argument("--out", default="benchmarks/demo_refiner")
     ap.add_argument("--name", default="results")
+    ap.add_argument("--protocols", default="detector,paper")
+    ap.add_argument("--baseline", default="benchmarks/baselines/results.json",
+                    help="the learning-free baseline's results.json to show beside (skipped when missing)")
     args = ap.parse_args(argv)
 
     from scflow.demo import run_demo
     from scflow.io_utils import write_json_atomic, write_text_atomic
+    from scflow.protocols import PROTOCOLS
 
     data, out = Path(args.data), Path(args.out)
     ensure_split(data, args.split, args.images, args.split_seed)
     runs = []
-    for c in [int(x) for x in args.cycles.split(",")]:
-        t0 = time.perf_counter()
-        r = run_demo(out_dir=out / f"_work_c{c}", checkpoint=args.checkpoint, device="cpu", seed=args.noise_seed,
-                     cycles=c, figures=False, progress=False, log=lambda m: None, dataset_dir=data,
-                     split_name=args.split)
-        runs.append({"cycles": c, "iters": r["iters"], "instances": r["instances"],
-                     "passed_through": r["passed_through"], "initial": r["initial"], "refined": r["refined"],
-                     "ms_per_object": r["ms_per_object"], "wall_s": time.perf_counter() - t0})
-        print(f"cycles {c}: ADD(-S)-0.1d {r['initial']['add_0.1d']:.3f} -> {r['refined']['add_0.1d']:.3f}, "
-              f"AR {r['initial']['ar']:.3f} -> {r['refined']['ar']:.3f}, {r['ms_per_object']:.1f} ms/object")
+    for proto in args.protocols.split(","):
+        for c in [int(x) for x in args.cycles.split(",")]:
+            t0 = time.perf_counter()
+            r = run_demo(out_dir=out / f"_work_{proto}_c{c}", checkpoint=args.checkpoint, device="cpu",
+                         seed=args.noise_seed, protocol=proto, cycles=c, figures=False, progress=False,
+                         log=lambda m: None, dataset_dir=data, split_name=args.split)
+            runs.append({"protocol": proto, "cycles": c, "iters": r["iters"], "instances": r["instances"],
+                         "passed_through": r["passed_through"], "initial": r["initial"], "refined": r["refined"],
+                         "ms_per_object": r["ms_per_object"], "wall_s": time.perf_counter() - t0})
+            print(f"{proto}, cycles {c}: ADD(-S)-0.1d {r['initial']['add_0.1d']:.3f} -> "
+                  f"{r['refined']['add_0.1d']:.3f}, AR {r['initial']['ar']:.3f} -> {r['refined']['ar']:.3f}, "
+                  f"{r['ms_per_object']:.1f} ms/object", flush=True)
     ckpt = Path(args.checkpoint)
     metrics = Path(args.metrics) if args.metrics else (ckpt if ckpt.is_dir() else ckpt.parent) / "metrics.csv"
     train = plot_training(metrics, out / "training_curve.png") if metrics.is_file() else None
@@ -103,19 +129,29 @@ def main(argv=None) -> int:
     except OSError:
         commit = ""
     res = {"checkpoint": str(args.checkpoint), "data": str(data), "split": args.split,
-           "noise": "Euler N(0,15 deg) per axis, xy N(0,15 mm), z N(0,50 mm)", "noise_seed": args.noise_seed,
+           "protocols": {p: list(PROTOCOLS[p]) for p in args.protocols.split(",")}, "noise_seed": args.noise_seed,
            "runs": runs, "training": train, "hardware": hardware(), "commit": commit,
            "command": " ".join([os.path.basename(sys.executable), *sys.argv])}
-    write_json_atomic(out / f"{args.name}.json", res)
     lines = [f"# Demo refiner accuracy on a held-out synthetic split ({args.split}, {runs[0]['instances']} instances)",
-             "", f"Checkpoint `{args.checkpoint}`; initial poses: {res['noise']}, seed {args.noise_seed}.",
+             "", f"Checkpoint `{args.checkpoint}`; initial poses: the GT perturbed under each protocol "
+             f"(scflow/protocols.py: {', '.join(f'{p} {v}' for p, v in res['protocols'].items())}; Euler deg, "
+             f"x/y mm, z mm), seed {args.noise_seed}.",
              f"Hardware: {res['hardware']['cpu']}, {res['hardware']['threads']} threads, torch "
              f"{res['hardware']['torch']}, GPU: {res['hardware']['gpu']}. Commit {commit[:10]}.", "",
-             "| cycles | iterations | ADD(-S)-0.1d initial | refined | BOP AR initial | refined | ms/object (CPU) |",
-             "|---|---|---|---|---|---|---|"]
-    for r in runs:
-        lines.append(f"| {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | {r['refined']['add_0.1d']:.3f} "
-                     f"| {r['initial']['ar']:.3f} | {r['refined']['ar']:.3f} | {r['ms_per_object']:.1f} |")
+             "| protocol | method | cycles | iterations | ADD(-S)-0.1d initial | refined | BOP AR initial | refined "
+             "| ms/object (CPU) |", "|---|---|---|---|---|---|---|---|---|"]
+    base = baseline_rows(Path(args.baseline), args.split, args.noise_seed)
+    for proto in args.protocols.split(","):
+        for r in [r for r in runs if r["protocol"] == proto]:
+            lines.append(f"| {proto} | scflow | {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | "
+                         f"{r['refined']['add_0.1d']:.3f} | {r['initial']['ar']:.3f} | {r['refined']['ar']:.3f} | "
+                         f"{r['ms_per_object']:.1f} |")
+        for b in base.get(proto, []):
+            lines.append(f"| {proto} | learning-free DIS + RANSAC-PnP | – | {b['iters']} | {b['initial_add']:.3f} | "
+                         f"{b['refined_add']:.3f} | {b['initial_ar']:.3f} | {b['refined_ar']:.3f} | "
+                         f"{b['ms_per_object']:.1f} |")
+    res["baseline"] = base
+    write_json_atomic(out / f"{args.name}.json", res)
     if train:
         lines += ["", f"Training: {train['steps']} steps; last 10% of the log: loss {train['final_loss_mean_last10pct']:.2f}, "
                   f"point error on training crops {train['train_add0_mm_last10pct']:.1f} mm initial -> "
