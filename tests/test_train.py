@@ -403,3 +403,26 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
     init_weights_from(model, "demo", mcfg)
     want = demo.state_dict()
     assert all(torch.equal(v, want[k]) for k, v in model.state_dict().items())
+
+
+def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(dataset_root, tmp_path, monkeypatch,
+                                                                           capsys, one_thread):
+    import scflow.train as T
+    from scflow.cli import main
+
+    real, calls = T.compute_loss, []
+
+    def loss_then_ctrl_c(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(T, "compute_loss", loss_then_ctrl_c)
+    out = tmp_path / "run"
+    rc = main(["train", "--data", str(dataset_root), "--config", "tiny", "--out", str(out), "--steps", "6",
+               "--batch-size", "2", "--renderer", "torch", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 130
+    assert f"interrupted; checkpointed at step 2 ({out / 'last'}.json): rerun the same command with --resume" in err
+    assert json.loads((out / "last.json").read_text())["step"] == 2

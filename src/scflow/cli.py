@@ -71,7 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt as err:
         term = isinstance(err, Terminated)
-        print(f"scflow {args.command}: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        note = getattr(err, "scflow_note", None)
+        print(f"scflow {args.command}: {'terminated' if term else 'interrupted'}" + (f"; {note}" if note else ""),
+              file=sys.stderr)
         return 143 if term else 130
     finally:
         if old is not None:

@@ -495,9 +495,13 @@ def train(opts: TrainOptions) -> TrainResult:
                     or done == end:
                 save(done)
                 last_saved, t_ckpt = done, time.perf_counter()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         if not updating and last_saved != completed:  # keep the progress of the interrupted run
             save(completed)
+            last_saved = completed
+        if dist.main:  # what to do next, printed by the CLI after "interrupted"
+            err.scflow_note = (f"checkpointed at step {last_saved} ({stem}.json): rerun the same command with "
+                               f"--resume" if last_saved is not None else "no checkpoint written yet")
         raise
     finally:
         bar.close()
