@@ -3,17 +3,8 @@ start SCFlow training from.
 
 The authors initialise SCFlow from RAFT trained on generic optical flow with the free lookup. We cannot
 ship those weights, so this module trains the same network (free lookup, no pose head) on cheap synthetic
-image pairs whose dense flow is exact by construction, FlyingChairs-style:
-
-- a background texture (procedural, or crops of a user image folder) on a canvas larger than the image,
-  moved by a random homography H_0;
-- 1-2 foreground layers on top, each moved by its own homography H_l: rendered views of user meshes
-  (`objects_dir`, e.g. the demo objects) or textured random polygons;
-- image 1 ("render", the source) is the composite at rest, image 2 ("real") the composite after the
-  motion; flow(p) = H_l(p) - p for the layer l in front at p; pixels whose target leaves image 2 or is
-  covered there by another layer are invalid;
-- photometric jitter (augment.augment_crop: HSV, blur, noise) independently per image
-(the pairs live in scflow/flow_pairs.py; this module is the network call and the loop).
+image pairs whose dense flow is exact by construction, FlyingChairs-style (scflow/flow_pairs.py: textures
+and foreground layers, each under its own homography); this module is the network call and the loop.
 
 Pair k is a pure function of (seed, k) (as scflow.data.CropDataset); the loop reseeds torch before every
 step (scflow.train.step_seed), so a resumed run replays the uninterrupted one. The checkpoint is an SCFlow
@@ -159,6 +150,7 @@ def _configs(opts: PretrainOptions, doc: dict | None):
     """(ModelConfig with lookup=free, pose=pnp; TrainConfig; data settings) of a new run, or the
     checkpoint's on resume, where explicit values that would change the run are refused."""
     from scflow.config import TrainConfig, config_from_dict, get_preset
+    from scflow.train import _as_json
 
     if doc is None:
         mcfg, tc = get_preset(opts.config, lookup="free", pose="pnp")
@@ -203,13 +195,6 @@ def _configs(opts: PretrainOptions, doc: dict | None):
     if opts.log_every is not None:
         keep["log_every"] = opts.log_every
     return mcfg, dataclasses.replace(tc, **keep), data
-
-
-def _as_json(v):
-    """Tuples and lists compare equal after a JSON round trip (checkpoints store tuples as lists)."""
-    import json
-
-    return json.loads(json.dumps(v))
 
 
 def pretrain(opts: PretrainOptions) -> PretrainResult:
@@ -339,18 +324,8 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
 
 
 def _metrics_log(path: Path, start: int):
-    """scflow.train.MetricsLog (same resume rule: rows past the checkpoint are dropped) with the columns
-    PRETRAIN_FIELDS, so rows without a validation share the header of rows with one."""
-    import csv
-
+    """scflow.train.MetricsLog (same resume rule: rows past the checkpoint are dropped) with exactly the
+    columns PRETRAIN_FIELDS, so rows without a validation share the header of rows with one."""
     from scflow.train import MetricsLog
 
-    class PretrainLog(MetricsLog):
-        def write(self, row: dict) -> None:
-            if self.w is None:
-                self.fields = PRETRAIN_FIELDS
-                self.w = csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
-                self.w.writeheader()
-            super().write(row)
-
-    return PretrainLog(path, start)
+    return MetricsLog(path, start, PRETRAIN_FIELDS, fixed=True)

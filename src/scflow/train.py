@@ -221,14 +221,17 @@ def evaluate(model, batches: list[dict], renderer, objects, mcfg, device) -> dic
 
 # ------------------------------------------------------------------------------------------ logging
 class MetricsLog:
-    """RUN/metrics.csv (rank 0): METRIC_FIELDS then one column per loss component (header fixed by the
-    first row), plus TensorBoard when `tensorboard` is installed. On resume, rows past the checkpoint's
-    step are dropped so the file reads as one uninterrupted run."""
+    """RUN/metrics.csv (rank 0): `lead` columns (METRIC_FIELDS) then, unless `fixed`, one column per further
+    key of the first row (the loss components; header fixed by that row), plus TensorBoard when
+    `tensorboard` and it is installed. On resume, rows past the checkpoint's step are dropped so the file
+    reads as one uninterrupted run. RUN/val.csv uses it with VAL_FIELDS and no TensorBoard."""
 
-    def __init__(self, path: Path, start_step: int):
+    def __init__(self, path: Path, start_step: int, lead: list[str] = METRIC_FIELDS, fixed: bool = False,
+                 tensorboard: bool = True):
         from scflow.io_utils import atomic_path
 
         self.path, self.fields, rows = path, None, []
+        self.lead, self.fixed = list(lead), fixed
         if start_step > 0 and path.is_file():
             with open(path, newline="") as f:
                 r = csv.DictReader(f)
@@ -243,15 +246,16 @@ class MetricsLog:
         self.w = None if not self.fields else csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
         self.tb = None
         try:
-            from torch.utils.tensorboard import SummaryWriter
+            if tensorboard:
+                from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(str(path.parent / "tb"), purge_step=start_step or None)
+                self.tb = SummaryWriter(str(path.parent / "tb"), purge_step=start_step or None)
         except Exception:  # tensorboard not installed: CSV only
             self.tb = None
 
     def write(self, row: dict) -> None:
         if self.w is None:
-            self.fields = METRIC_FIELDS + sorted(k for k in row if k not in METRIC_FIELDS)
+            self.fields = self.lead + ([] if self.fixed else sorted(k for k in row if k not in self.lead))
             self.w = csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
             self.w.writeheader()
         self.w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
@@ -265,24 +269,6 @@ class MetricsLog:
         self.f.close()
         if self.tb is not None:
             self.tb.close()
-
-
-class ValLog(MetricsLog):
-    """RUN/val.csv: one row per validation (VAL_FIELDS, then the protocols' metrics), same resume rule."""
-
-    def __init__(self, path: Path, start_step: int):
-        super().__init__(path, start_step)
-        if self.tb is not None:  # validation rows go to the CSV only; the losses' writer owns tb/
-            self.tb.close()
-            self.tb = None
-
-    def write(self, row: dict) -> None:
-        if self.w is None:
-            self.fields = VAL_FIELDS + sorted(k for k in row if k not in VAL_FIELDS)
-            self.w = csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
-            self.w.writeheader()
-        self.w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-        self.f.flush()
 
 
 # Fields that do not change the weights' shapes or meaning: an ablation variant may start from another's.
@@ -403,7 +389,7 @@ def train(opts: TrainOptions) -> TrainResult:
 
         heldout = HeldOut(opts.val_data, opts.val_split, objects, mcfg.crop_size, tc, n=opts.val_n,
                           min_visib=opts.min_visib)
-        val_log = ValLog(out_dir / "val.csv", start)
+        val_log = MetricsLog(out_dir / "val.csv", start, VAL_FIELDS, tensorboard=False)
     cpu0 = cpu_seconds()
 
     def run_cpu() -> float:  # training CPU seconds of the whole run so far (validation excluded)
