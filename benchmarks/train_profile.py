@@ -8,6 +8,8 @@ same data, same seeds):
   threads=1   - one torch thread (what a second process, e.g. a DataLoader worker, leaves for the math)
   iters=k     - fewer recurrent iterations in training than at test (the loss is taken on every iteration)
   compile     - torch.compile of the recurrent update block (the part that repeats)
+  cache       - decoded images kept in memory (`scflow train --cache-mb`), timed warm: every image the
+                timed steps draw was decoded once before, as in a run past its first pass over the data
 The data stage's cost is what a DataLoader worker takes off the critical path: `overlap` estimates the
 step time with one worker as max(data, the rest).
 
@@ -37,7 +39,7 @@ def timed(fn, n: int, warmup: int = 2) -> dict:
     return {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu), "runs": n}
 
 
-def build(data: str, preset: str, batch: int, iters: int | None, seed: int = 0):
+def build(data: str, preset: str, batch: int, iters: int | None, seed: int = 0, cache_mb: float = 0.0):
     from scflow.data import CropDataset, build_index, build_objects, open_sources, renderer_for
     from scflow.config import get_preset
     from scflow.model.scflow import SCFlow
@@ -49,7 +51,7 @@ def build(data: str, preset: str, batch: int, iters: int | None, seed: int = 0):
     objects, meshes = build_objects(dss, None, tc.n_points)
     mcfg = dataclasses.replace(mcfg, object_ids=tuple(objects.obj_ids))
     index = build_index(srcs, objects.obj_ids)
-    ds = CropDataset(srcs, index, objects, mcfg.crop_size, tc, seed, augment=True)
+    ds = CropDataset(srcs, index, objects, mcfg.crop_size, tc, seed, augment=True, cache_mb=cache_mb)
     torch.manual_seed(seed)
     model = SCFlow(mcfg)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -58,14 +60,14 @@ def build(data: str, preset: str, batch: int, iters: int | None, seed: int = 0):
 
 
 def profile(data: str, preset: str, batch: int, n: int, iters: int | None = None, threads: int = 2,
-            compile_update: bool = False) -> dict:
+            compile_update: bool = False, cache: bool = False) -> dict:
     from torch.utils.data import default_collate
 
     from scflow.data import render_references
     from scflow.train import compute_loss, forward_batch
 
     torch.set_num_threads(threads)
-    ds, objects, renderer, model, opt, mcfg, tc = build(data, preset, batch, iters)
+    ds, objects, renderer, model, opt, mcfg, tc = build(data, preset, batch, iters, cache_mb=8192 if cache else 0)
     if compile_update:
         model.update = torch.compile(model.update, dynamic=False)
     model.train()
@@ -76,6 +78,10 @@ def profile(data: str, preset: str, batch: int, n: int, iters: int | None = None
         k[0] += 1
         return default_collate(items)
 
+    if cache:  # warm: decode every image of the samples timed below (data: 1+2+n, step: 2+n batches) once
+        for kk in range(5 + 2 * n):
+            for j in range(batch):
+                ds[kk * batch + j]
     batch0 = data_stage()
     res = {"data": timed(data_stage, n)}
     res["render"] = timed(lambda: render_references(renderer, batch0, objects, mcfg.crop_size), n)
@@ -113,7 +119,7 @@ def profile(data: str, preset: str, batch: int, n: int, iters: int | None = None
              "optimiser_s": max(s - d - fb, 0.0), "step_s": s,
              "crops_per_s": batch / s, "crops_per_s_with_worker": batch / max(d, s - d)}
     return {"preset": preset, "batch": batch, "iters": mcfg.iters, "threads": threads,
-            "compile_update": compile_update, "stages": res, "split": split}
+            "compile_update": compile_update, "cache": cache, "stages": res, "split": split}
 
 
 def main(argv=None) -> int:
@@ -125,6 +131,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default="base,threads=1,iters=2,compile")
     ap.add_argument("--threads", type=int, default=2, help="torch threads of every variant but threads=1")
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--name", default="train_profile", help="file stem of the JSON and markdown results")
     args = ap.parse_args(argv)
 
     from scflow.hardware import describe
@@ -142,6 +149,8 @@ def main(argv=None) -> int:
                 kw["iters"] = int(v.split("=")[1])
             elif v == "compile":
                 kw["compile_update"] = True
+            elif v == "cache":
+                kw["cache"] = True
             r = profile(args.data, preset, B, args.n, **kw)
             r["variant"] = v
             rows.append(r)
@@ -151,9 +160,10 @@ def main(argv=None) -> int:
                   f"{s['optimiser_s']*1e3:.0f}; with a worker {s['crops_per_s_with_worker']:.1f})", flush=True)
     out = Path(args.out)
     hw = describe()
-    write_json_atomic(out / "train_profile.json", {"hardware": hw, "rows": rows})
+    write_json_atomic(out / f"{args.name}.json", {"hardware": hw, "rows": rows})
     lines = [f"# One training step, per stage ({hw['cpu']}, {hw['cpu_count']} cores, torch {hw['torch']}, CPU only)",
-             "", "Medians over steps after warm-up, one process, GL renderer, --workers 0. `with a worker` = "
+             "", f"Medians over steps after warm-up, one process, GL renderer, --workers 0, {args.threads} torch "
+             "thread(s) unless the variant says otherwise. `with a worker` = "
              "batch / max(data, rest): the step rate when a DataLoader worker prepares the next batch.", "",
              "| preset | variant | batch | iters | data ms | render ms | forward ms | backward ms | optimiser ms "
              "| step ms | crops/s | crops/s with a worker |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -163,7 +173,7 @@ def main(argv=None) -> int:
                      f"{s['render_s']*1e3:.0f} | {s['forward_s']*1e3:.0f} | {s['backward_s']*1e3:.0f} | "
                      f"{s['optimiser_s']*1e3:.0f} | {s['step_s']*1e3:.0f} | {s['crops_per_s']:.1f} | "
                      f"{s['crops_per_s_with_worker']:.1f} |")
-    write_text_atomic(out / "train_profile.md", "\n".join(lines) + "\n")
+    write_text_atomic(out / f"{args.name}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -45,7 +45,7 @@ def dataset_root(tmp_path_factory):
     return root / "ds"
 
 
-def _pipeline(root, split="train", seed=0, augment=True):
+def _pipeline(root, split="train", seed=0, augment=True, cache_mb=0.0):
     from scflow.config import get_preset
     from scflow.data import CropDataset, build_index, build_objects, open_sources
 
@@ -53,7 +53,8 @@ def _pipeline(root, split="train", seed=0, augment=True):
     dss, srcs = open_sources([root], split)
     objs, meshes = build_objects(dss, None, tc.n_points)
     idx = build_index(srcs, objs.obj_ids)
-    return CropDataset(srcs, idx, objs, mcfg.crop_size, tc, seed, augment=augment), objs, meshes, mcfg, tc
+    return (CropDataset(srcs, idx, objs, mcfg.crop_size, tc, seed, augment=augment, cache_mb=cache_mb),
+            objs, meshes, mcfg, tc)
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -92,6 +93,31 @@ def test_samples_are_a_pure_function_of_seed_and_index(dataset_root):
     # Ranks see distinct indices.
     r1 = next(iter(make_loader(ds, 4, start_step=3, end_step=4, rank=1, world_size=2)))
     assert r1["k"].tolist() == [28, 29, 30, 31]
+
+
+def test_the_image_cache_changes_no_sample_and_keeps_to_its_budget(dataset_root):
+    import dataclasses
+
+    plain, *_ = _pipeline(dataset_root)
+    cached, *_ = _pipeline(dataset_root, cache_mb=64)
+    # Every sample swaps its background (the path that reads all masks of an image) or not, cold and warm.
+    for ds in (plain, cached):
+        ds.aug = dataclasses.replace(ds.aug, p_background=0.5)
+    ks = list(range(40)) * 2  # the second pass is served from memory
+    for k in ks:
+        a, b = plain[k], cached[k]
+        assert all(torch.equal(a[n], b[n]) for n in a), k
+    c = cached.images
+    n_img = len({(int(s), int(sc), int(im)) for s, sc, im in zip(plain.index.source, plain.index.scene, plain.index.image)})
+    assert 0 < len(c._rgb) <= n_img and len(c._mask) > 0 and len(c._union) > 0
+    assert c.used == sum(v.nbytes for v in c._rgb.values()) + sum(v[1].nbytes for t in (c._mask, c._union) for v in t.values())
+    # A mask costs 1 bit per pixel in memory.
+    shape, bits = next(iter(c._mask.values()))
+    assert bits.nbytes == -(-shape[0] * shape[1] // 8)
+    # A budget smaller than one image keeps nothing and still returns the same samples.
+    tiny, *_ = _pipeline(dataset_root, cache_mb=0.1)
+    tiny.aug = plain.aug
+    assert torch.equal(tiny[3]["real"], plain[3]["real"]) and len(tiny.images._rgb) == 0
 
 
 def test_sample_geometry_is_consistent(dataset_root):
@@ -343,6 +369,45 @@ def test_init_from_another_variant_copies_the_shared_weights(dataset_root, tmp_p
     wide = dataclasses.replace(get_preset("tiny")[0], feat_dim=40, object_ids=cfg.object_ids)
     with pytest.raises(CheckpointError, match="feat_dim"):
         init_weights_from(SCFlow(wide), str(tmp_path / "src" / "last"), wide)
+
+
+def test_init_from_another_crop_size_keeps_what_the_pose_head_computes(one_thread):
+    """--init-from a 64 px checkpoint into a 128 px model: every convolution is copied as is; the pose head's
+    first FC layer (over the trunk's flattened 1x1 map, now 2x2) is spread over the new cells, so on a map
+    that repeats each old cell it computes the old output exactly (a closed form, not a tolerance)."""
+    from scflow.checkpoint import load_checkpoint
+    from scflow.model.scflow import SCFlow
+    from scflow.train import _resize_flat_fc, init_weights_from
+
+    src, cfg, _ = load_checkpoint(TINY_PRETRAINED, "cpu")
+    big_cfg = dataclasses.replace(cfg, crop_size=128)
+    big = SCFlow(big_cfg)
+    init_weights_from(big, str(TINY_PRETRAINED), big_cfg)
+    for k, v in big.state_dict().items():
+        if not k.endswith("fc.0.weight"):
+            assert torch.equal(v, src.state_dict()[k]), k
+    old = src.pose_head.trunk.fc[0]
+    new = big.pose_head.trunk.fc[0]
+    C = cfg.pose_conv_dim
+    assert new.weight.shape == (old.weight.shape[0], C * 4)
+    x_old = torch.randn(3, C, 1, 1)
+    y_old = old(x_old.flatten(1))
+    y_new = new(x_old.expand(3, C, 2, 2).flatten(1))
+    assert torch.allclose(y_new, y_old, atol=1e-5)
+    # 2x2 -> 3x3 (a 96 px crop's 12x12 map gives 2x2, 20x20 gives 3x3): cells inherit unevenly, sums still hold.
+    w = torch.randn(5, 2 * 4)
+    w3 = _resize_flat_fc(w, torch.Size((5, 2 * 9)), 2)
+    x = torch.randn(4, 2, 2, 2)
+    x3 = torch.nn.functional.interpolate(x, size=(3, 3), mode="nearest")
+    assert torch.allclose(x3.flatten(1) @ w3.T, x.flatten(1) @ w.T, atol=1e-5)
+    # and the model runs at its own crop size
+    B, S = 2, 128
+    out = big(torch.rand(B, 3, S, S), torch.rand(B, 3, S, S), torch.full((B, S, S), 500.0),
+              torch.tensor([[200.0, 0, 64], [0, 200.0, 64], [0, 0, 1]]).expand(B, 3, 3),
+              torch.eye(4).expand(B, 4, 4).clone().index_put_((torch.arange(B), torch.tensor([2, 2]), torch.tensor([3, 3])),
+                                                              torch.tensor([500.0, 500.0])),
+              torch.zeros(B, dtype=torch.long))
+    assert out["poses"][-1].shape == (B, 4, 4) and torch.isfinite(out["poses"][-1]).all()
 
 
 # ------------------------------------------------------------------------------------------ validation

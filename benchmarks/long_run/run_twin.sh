@@ -14,6 +14,6 @@ fi
 init=(); [ -f "$OUT/last.json" ] || init=(--init-from "${INIT:-$RUNS/L2_oldloss/best}")
 "$SC" train --data "$DATA" --config tiny --steps 100000 --batch-size 16 --lr 4e-4 --set pct_start=0.01 \
     --set p_detector_noise=0.5 --set pose_loss=disentangled --set pose_norm=l1 --set w_flow=0.1 \
-    --set w_mask=10.0 --workers 0 --log-every 100 --checkpoint-every 500 --renderer gl --seed 22 \
+    --set w_mask=10.0 --workers 0 --cache-mb 4096 --log-every 100 --checkpoint-every 500 --renderer gl --seed 22 \
     --val-data "$DATA" --val-split val --val-every 500 --no-progress --resume --out "$OUT" "${init[@]}" \
     >> "$OUT.log" 2>&1

@@ -156,11 +156,12 @@ class CropDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, sources: Sequence[Source], index: InstanceIndex, objects: ObjectSet, crop_size: int,
-                 train_cfg, seed: int, augment: bool = True):
+                 train_cfg, seed: int, augment: bool = True, cache_mb: float = 0.0):
         self.sources, self.index, self.objects = list(sources), index, objects
         self.S, self.tc, self.seed, self.augment = int(crop_size), train_cfg, int(seed), augment
         self.aug = AugmentParams.from_train_config(train_cfg)
         self.points = torch.from_numpy(objects.points)
+        self.images = ImageCache(self.sources, cache_mb)
 
     def __len__(self) -> int:
         return 2**62  # indices are drawn by StepSampler; every k is valid
@@ -190,12 +191,13 @@ class CropDataset(torch.utils.data.Dataset):
         scale = float(rng.uniform(*tc.crop_scale)) if self.augment else float(tc.test_scale)
         ct = crop_transform(pts, T0, K, self.S, scale)
         M = ct.M[0].numpy()
-        real = warp_crop(sp.rgb(scene, im), M, self.S).astype(np.float32) / 255.0
-        visib = warp_crop(sp.mask_visib(scene, im, gid), M, self.S, nearest=True)
+        key = (int(self.index.source[i]), scene, im)
+        real = warp_crop(self.images.rgb(key), M, self.S).astype(np.float32) / 255.0
+        visib = warp_crop(self.images.mask(key, gid), M, self.S, nearest=True)
         if self.augment:
             fg = None
             if src.synthetic and self.aug.p_background > 0:
-                fg = _LazyForeground(sp, scene, im, len(sp.gt(scene, im)), M, self.S)
+                fg = _LazyForeground(self.images, key, M, self.S)
             real = augment_crop(real, rng, self.aug, foreground=fg)
         return {"real": torch.from_numpy(np.ascontiguousarray(real)).permute(2, 0, 1).contiguous(),
                 "visib": torch.from_numpy(visib), "K": ct.K_crop[0].float(), "T0": T0[0].float(), "T_gt": T_gt[0].float(),
@@ -205,19 +207,77 @@ class CropDataset(torch.utils.data.Dataset):
                 "symmetric": torch.tensor(self.objects.symmetric[oi]), "k": torch.tensor(int(k), dtype=torch.long)}
 
 
+class ImageCache:
+    """Decoded images and masks of the sources, kept in memory up to `cache_mb` MiB (0: decode every time).
+
+    PNG decoding is most of a training step's data time on CPU (benchmarks/results/train_profile.md), and a
+    training run draws every image many times. Masks are stored bit-packed (8x smaller). Entries are added
+    until the budget is spent and then kept (no eviction: the draws are uniform, so any full cache serves
+    the same share). The arrays returned are exactly what the split's readers return, so the samples,
+    and an exactly resumed run, do not depend on the cache. Each DataLoader worker holds its own cache.
+    Keys are (source index, scene_id, im_id).
+    """
+
+    def __init__(self, sources: Sequence[Source], cache_mb: float = 0.0):
+        self.sources, self.budget, self.used = list(sources), int(float(cache_mb) * 2**20), 0
+        self._rgb, self._mask, self._union = {}, {}, {}
+
+    def _keep(self, table: dict, key, value):
+        n = value.nbytes if isinstance(value, np.ndarray) else value[1].nbytes  # an array or a packed mask
+        if self.used + n <= self.budget:
+            table[key] = value
+            self.used += n
+        return value
+
+    def rgb(self, key) -> np.ndarray:
+        """(H,W,3) uint8, as BopSplit.rgb."""
+        if key in self._rgb:
+            return self._rgb[key]
+        si, scene, im = key
+        return self._keep(self._rgb, key, self.sources[si].split.rgb(scene, im))
+
+    def mask(self, key, gid: int) -> np.ndarray:
+        """(H,W) bool visible mask of GT instance gid, as BopSplit.mask_visib."""
+        hit = self._mask.get((*key, gid))
+        if hit is not None:
+            return _unpack(hit)
+        si, scene, im = key
+        m = np.asarray(self.sources[si].split.mask_visib(scene, im, gid), dtype=bool)
+        self._keep(self._mask, (*key, gid), _pack(m))
+        return m
+
+    def union(self, key) -> np.ndarray:
+        """(H,W) bool union of all instances' visible masks of one image."""
+        hit = self._union.get(key)
+        if hit is not None:
+            return _unpack(hit)
+        si, scene, im = key
+        union = None
+        for gid in range(len(self.sources[si].split.gt(scene, im))):
+            m = self.mask(key, gid)
+            union = m if union is None else union | m
+        self._keep(self._union, key, _pack(union))
+        return union
+
+
+def _pack(m: np.ndarray) -> tuple:
+    return m.shape, np.packbits(m, axis=None)
+
+
+def _unpack(packed: tuple) -> np.ndarray:
+    shape, bits = packed
+    return np.unpackbits(bits, count=int(np.prod(shape))).reshape(shape).astype(bool)
+
+
 class _LazyForeground:
     """Union of all instances' visible masks in the crop, read only if the background swap happens."""
 
-    def __init__(self, split, scene: int, im: int, n_gt: int, M: torch.Tensor, S: int):
-        self.args = (split, scene, im, n_gt, M, S)
+    def __init__(self, images: ImageCache, key, M: np.ndarray, S: int):
+        self.args = (images, key, M, S)
 
     def __call__(self) -> np.ndarray:
-        split, scene, im, n_gt, M, S = self.args
-        union = None
-        for gid in range(n_gt):
-            m = np.asarray(split.mask_visib(scene, im, gid), dtype=bool)
-            union = m if union is None else union | m
-        return warp_crop(union, M, S, nearest=True)
+        images, key, M, S = self.args
+        return warp_crop(images.union(key), M, S, nearest=True)
 
 
 def warp_crop(image: np.ndarray, M: np.ndarray, size: int, nearest: bool = False) -> np.ndarray:

@@ -42,6 +42,7 @@ class TrainOptions:
     checkpoint_minutes: float = 5.0
     snapshots: bool = False               # also keep step_%07d checkpoints
     workers: int = 0
+    cache_mb: float = 2048.0              # decoded training images kept in memory per process (data.ImageCache)
     split: str = "train"
     device: str = "auto"
     bf16: bool = False
@@ -279,26 +280,54 @@ _VARIANT_FIELDS = {"name", "lookup", "pose", "iters", "pnp_reproj_px", "pnp_iter
 def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     """Copy the weights of checkpoint `path` into `model` (built from mcfg) for --init-from.
 
-    The architectures must agree on every ModelConfig field but the variant switches (_VARIANT_FIELDS);
-    the pose head is copied when both have one, and left at its identity initialisation when only the
-    model has one (a PnP checkpoint as the start of a regressor run). Raises CheckpointError otherwise."""
+    The architectures must agree on every ModelConfig field but the variant switches (_VARIANT_FIELDS)
+    and crop_size; the pose head is copied when both have one, and left at its identity initialisation
+    when only the model has one (a PnP checkpoint as the start of a regressor run). Every convolution is
+    resolution-free; only the pose head's first FC layer sees the crop size (it flattens the trunk's
+    s x s map), and is carried over by `_resize_flat_fc`. Raises CheckpointError otherwise."""
     from scflow import checkpoint as ckpt
     from scflow.config import config_to_dict
 
     # Same resolution as `scflow refine --checkpoint`: a stem, a .json, a run folder or a shipped name (demo).
     net, src_cfg, _ = ckpt.load_model_for_inference(path, "cpu")
     a, b = config_to_dict(src_cfg)["model"], config_to_dict(mcfg)["model"]
-    same = set(_VARIANT_FIELDS) | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
+    same = set(_VARIANT_FIELDS) | {"crop_size"} | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
     diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
     if diff:
         raise CheckpointError(str(path), f"--init-from: architecture differs from the requested one in "
                                          f"{', '.join(diff)}")
     src = {k: v for k, v in net.state_dict().items()
            if not (k.startswith("pose_head.") and model.pose_head is None)}
+    own = model.state_dict()
+    for k, v in list(src.items()):
+        if k in own and own[k].shape != v.shape and k.startswith("pose_head.") and k.endswith("fc.0.weight"):
+            src[k] = _resize_flat_fc(v, own[k].shape, mcfg.pose_conv_dim)
     missing, unexpected = model.load_state_dict(src, strict=False)
     bad = [k for k in list(missing) + list(unexpected) if not k.startswith("pose_head.")]
     if bad:
         raise CheckpointError(str(path), f"--init-from: weights do not fit ({bad[:3]})")
+
+
+def _resize_flat_fc(w: torch.Tensor, shape: torch.Size, channels: int) -> torch.Tensor:
+    """A Linear weight (out, C*s*s) over a flattened (C,s,s) map -> (out, C*n*n) for an n x n map.
+
+    Each new spatial cell takes the weight of the old cell it falls in, divided by the cells per old
+    cell: on a map that is constant within each old cell the layer gives the old output, so a head
+    trained at one crop size starts a run at another where it left off, not from scratch."""
+    out, s2, n2 = w.shape[0], w.shape[1] // channels, shape[1] // channels
+    s, n = round(s2 ** 0.5), round(n2 ** 0.5)
+    if s * s * channels != w.shape[1] or n * n * channels != shape[1] or out != shape[0]:
+        raise CheckpointError("--init-from", f"pose head FC {tuple(w.shape)} cannot be resized to {tuple(shape)}")
+    src = _nearest_source(s, n).flatten()                       # (n*n,) old cell of each new cell
+    count = torch.bincount(src, minlength=s * s).to(w.dtype)    # new cells per old cell
+    return (w.reshape(out, channels, s * s)[:, :, src] / count[src]).reshape(shape)
+
+
+def _nearest_source(s: int, n: int) -> torch.Tensor:
+    """(n,n) long: the index of the old s x s cell each new cell copies under nearest interpolation."""
+    idx = torch.nn.functional.interpolate(torch.arange(s * s, dtype=torch.float32).reshape(1, 1, s, s),
+                                          size=(n, n), mode="nearest")
+    return idx.reshape(n, n).long()
 
 
 # ------------------------------------------------------------------------------------------ the loop
@@ -340,7 +369,8 @@ def train(opts: TrainOptions) -> TrainResult:
     objects, meshes = build_objects(datasets, objects_ids, n_points=tc.n_points)
     mcfg = dataclasses.replace(mcfg, object_ids=tuple(objects.obj_ids))
     index = build_index(sources, objects.obj_ids, opts.min_visib)
-    dataset = CropDataset(sources, index, objects, mcfg.crop_size, tc, tc.seed, augment=True)
+    dataset = CropDataset(sources, index, objects, mcfg.crop_size, tc, tc.seed, augment=True,
+                          cache_mb=opts.cache_mb)
 
     torch.manual_seed(tc.seed)  # the initial weights are a function of the seed
     model = SCFlow(mcfg).to(dist.device)

@@ -35,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-minutes", type=float, default=5.0, metavar="M", help="checkpoint every M minutes")
     p.add_argument("--snapshots", action="store_true", help="keep a step_NNNNNNN checkpoint at each save")
     p.add_argument("--workers", type=int, default=0, metavar="W", help="DataLoader worker processes (default 0)")
+    p.add_argument("--cache-mb", type=float, default=2048, metavar="MB",
+                   help="keep decoded training images in memory up to MB MiB per process (default 2048; 0: off); "
+                        "decoding PNGs is most of a CPU step's data time")
     p.add_argument("--split", default="train", help="split folder in every dataset (default train)")
     p.add_argument("--objects", type=_objects, default=None, metavar="IDS", help="train on these object ids only")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
@@ -72,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 0:
         raise InputError("--workers", f"must be >= 0, got {args.workers}")
+    if not args.cache_mb >= 0:
+        raise InputError("--cache-mb", f"must be >= 0, got {args.cache_mb}")
     if args.val_every < 1 or args.val_n < 1:
         raise InputError("--val-every/--val-n", f"must be >= 1, got {args.val_every} and {args.val_n}")
     if not 0.0 <= args.min_visib <= 1.0:
@@ -79,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     opts = TrainOptions(data=args.data, out=args.out, config=args.config, steps=args.steps,
                         batch_size=args.batch_size, resume=args.resume, seed=args.seed,
                         checkpoint_every=args.checkpoint_every, checkpoint_minutes=args.checkpoint_minutes,
-                        snapshots=args.snapshots, workers=args.workers, split=args.split, device=args.device,
+                        snapshots=args.snapshots, workers=args.workers, cache_mb=args.cache_mb, split=args.split, device=args.device,
                         bf16=args.bf16, amp=not args.no_amp, objects=args.objects, renderer=args.renderer,
                         min_visib=args.min_visib, log_every=args.log_every, progress=not args.no_progress,
                         overrides={**_parse_sets(args.set), **({} if args.lr is None else {"lr": args.lr})},
