@@ -2,9 +2,9 @@
 helpers, the per-stage profile of one forward pass, and the naive references that the optimisation
 table compares against (per-instance rendering, per-sample / per-iteration correlation, per-pixel lookup).
 
-The per-stage profile calls the model's own sub-modules (fnet, cnet, CorrBlock, update block, pose head,
-PnP) in the order of `SCFlow.forward`, with a device synchronisation around each stage; its final pose
-is compared with the model's forward output so that a drift between the two shows up in the results.
+The per-stage profile runs `SCFlow.forward` itself with a device synchronisation around each stage
+(forward hooks on its modules, timed wrappers on its stage methods and its pose step, `stage_timers`); its
+final pose is compared with an untimed forward so that a wrapper that changed the result would show.
 """
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import math
 import statistics
 import time
 from collections import defaultdict
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -20,11 +21,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from scflow.config import ModelConfig, get_preset
-from scflow.geometry import apply_pose_update, depth_to_object_points, pixel_grid, pose_induced_flow
-from scflow.model.corr import CorrBlock, _window, correlation_pyramid
-from scflow.model.pnp import pnp_poses
-from scflow.model.scflow import SCFlow, cell_centre_points, low_res_pose_flow
-from scflow.model.update import upsample_bilinear
+from scflow.model.corr import _window, correlation_pyramid
+from scflow.model.pose_step import Iterate
+from scflow.model.scflow import SCFlow
 
 IMAGE_HW = (480, 640)
 K_IMAGE = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
@@ -72,18 +71,6 @@ def model_config(preset: str, method: str) -> ModelConfig:
     return cfg
 
 
-def pnp_step(net: SCFlow, flow_full: Tensor, mask_full: Tensor | None, X: Tensor, fg: Tensor, K: Tensor,
-             T: Tensor) -> Tensor:
-    """One RANSAC-PnP on the full-resolution flow, on the pixels the mask head calls visible when there
-    are enough of them (as SCFlow.forward selects them)."""
-    sel = fg
-    if mask_full is not None:
-        vis = fg & (mask_full[:, 0] > 0.5)
-        enough = vis.flatten(1).sum(1) >= net.cfg.pnp_min_points
-        sel = torch.where(enough[:, None, None], vis, fg)
-    return pnp_poses(flow_full.float(), X, sel, K, T, net.pnp_params)[0]
-
-
 class PFAOnce(nn.Module):
     """PFA at test time as its authors run it: `iters` free-lookup flow iterations, then ONE RANSAC-PnP
     on the final flow (SCFlow.forward with pose="pnp" would solve PnP after every iteration, which is
@@ -92,16 +79,21 @@ class PFAOnce(nn.Module):
     def __init__(self, net: SCFlow):
         super().__init__()
         self.net, self.cfg = net, net.cfg
+        self.step = net.pose_step  # model/pose_step.PnPStep (pose="pnp"), kept apart from the loop's timers
 
     def forward(self, real, render, depth0, K, T0, obj_index, iters=None, return_flows=True):
         # the free lookup accumulates its full-resolution flow, so "last" costs what True does
         o = self.net(real, render, depth0, K, T0, obj_index, iters=iters, run_pnp=False,
                      return_flows=return_flows)
-        X = depth_to_object_points(depth0.float(), K.float(), T0.float())
+        frame = self.net.geometry(depth0.float(), K.float(), T0.float(), obj_index)
         masks = o.get("masks") or [None]
-        T = pnp_step(self.net, o["flows"][-1], masks[-1], X, depth0 > 0, K.float(), T0.float())
+        it = Iterate(None, None, None, None, flow_full=o["flows"][-1].float(), mask_full=masks[-1])
+        T = self.pnp(frame, it, T0.float())
         o["poses"] = [T] * (self.cfg.iters if iters is None else int(iters))
         return o
+
+    def pnp(self, frame, it, T):
+        return self.step(frame, it, T)
 
 
 def build(preset: str, method: str, dev: torch.device, seed: int = 0) -> tuple[nn.Module, ModelConfig]:
@@ -210,7 +202,15 @@ class StageTimer:
     """tm(name, fn) runs fn between two device synchronisations and adds its wall time to tm.t[name]."""
 
     def __init__(self, dev: torch.device):
-        self.dev, self.t = dev, defaultdict(float)
+        self.dev, self.t, self._t0 = dev, defaultdict(float), {}
+
+    def start(self, name: str) -> None:
+        sync(self.dev)
+        self._t0[name] = time.perf_counter()
+
+    def stop(self, name: str) -> None:
+        sync(self.dev)
+        self.t[name] += time.perf_counter() - self._t0.pop(name)
 
     def __call__(self, name: str, fn):
         sync(self.dev)
@@ -221,61 +221,74 @@ class StageTimer:
         return out
 
 
+@contextmanager
+def stage_timers(net: SCFlow, tm: StageTimer):
+    """Time SCFlow.forward's own stages while inside: forward hooks on its modules (fnet, cnet, update) and
+    timed wrappers on its stage methods and pose step (correlation, lookup, geometry, upsample,
+    pose_head = the pose step of any mode, pose_flow), so the profile runs the model's loop, not a copy."""
+    hooks = []
+    for name, mod in (("fnet", net.fnet), ("cnet", net.cnet), ("update", net.update)):
+        hooks.append(mod.register_forward_pre_hook(lambda m, a, n=name: tm.start(n)))
+        hooks.append(mod.register_forward_hook(lambda m, a, o, n=name: tm.stop(n)))
+
+    def timed(name, fn):
+        return lambda *a, **k: tm(name, lambda: fn(*a, **k))
+
+    class TimedCorr:  # the pyramid's lookups count as "lookup"
+        def __init__(self, corr):
+            self.corr = corr
+
+        def __call__(self, coords):
+            return tm("lookup", lambda: self.corr(coords))
+
+    class TimedStep:
+        def __init__(self, step):
+            self.step, self.needs_full_flow = step, step.needs_full_flow
+
+        def start(self, frame):
+            return tm("geometry", lambda: self.step.start(frame))
+
+        def __call__(self, frame, it, T):
+            return tm("pose_head", lambda: self.step(frame, it, T))
+
+    correlation = net.correlation
+    patched = {"correlation": lambda *a: TimedCorr(tm("correlation", lambda: correlation(*a))),
+               "geometry": timed("geometry", net.geometry), "_upsample": timed("upsample", net._upsample),
+               "pose_flow": timed("pose_flow", net.pose_flow), "pose_step": TimedStep(net.pose_step)}
+    saved_step = net.pose_step
+    try:
+        for k, v in patched.items():
+            setattr(net, k, v)
+        yield
+    finally:
+        for h in hooks:
+            h.remove()
+        for k in patched:
+            if k != "pose_step":
+                delattr(net, k)  # back to the class's methods
+        net.pose_step = saved_step
+
+
 @torch.inference_mode()
 def profile_forward(model: nn.Module, inp: tuple, tm: StageTimer, iters: int | None = None) -> Tensor:
-    """SCFlow.forward (or PFAOnce.forward) stage by stage -> final pose (B,4,4). Stages: fnet, cnet,
-    correlation (all-pairs + pyramid), geometry (object coordinates), then per iteration lookup, update
-    (motion encoder + GRU + flow/mask heads), upsample (full-resolution flow and mask), pose_head
-    (regressor + pose update) and pose_flow (pose-induced flows); PnP once at the end for PFA.
-    Mirrors the Refiner's call (return_flows="last"): with the shape lookup the full-resolution flow, mask
-    and pose-induced flow are made only where the model makes them (for the last iteration); the free
-    lookup accumulates its full-resolution flow every iteration."""
+    """SCFlow.forward (or PFAOnce.forward) with its stages timed (stage_timers) -> final pose (B,4,4).
+    Stages: fnet, cnet, correlation (all-pairs + pyramid), geometry (object coordinates), then per
+    iteration lookup, update (motion encoder + GRU + flow/mask heads), upsample (full-resolution flow and
+    mask), pose_head (the pose step) and pose_flow (pose-induced flows); PnP once at the end for PFA.
+    Called as the Refiner calls the network (return_flows="last"). The mask's full-resolution sigmoid
+    and the loop's bookkeeping are not in any stage."""
     net = model.net if isinstance(model, PFAOnce) else model
-    cfg = net.cfg
-    iters = cfg.iters if iters is None else iters
-    real, render, depth0, K, T0, oidx = inp
-    B, S = real.shape[0], cfg.crop_size
-    hs = S // 8
-    f_render, f_real = tm("fnet", lambda: net.fnet(torch.cat([render, real], 0))).chunk(2, 0)
-    ctx = tm("cnet", lambda: net.cnet(render))
-    h, c = torch.tanh(ctx[:, :cfg.hidden_dim]), torch.relu(ctx[:, cfg.hidden_dim:])
-    corr = tm("correlation", lambda: CorrBlock(f_render, f_real, cfg.corr_levels, cfg.corr_radius))
-
-    def geometry():
-        fg = depth0 > 0
-        X = depth_to_object_points(depth0, K, T0)
-        return (X, fg, *cell_centre_points(X, fg))
-
-    X, fg, Xc, vc, uvc = tm("geometry", geometry)
-    coords0 = pixel_grid(hs, hs, real.device, real.dtype).permute(2, 0, 1)[None]
-    pif_full, pif = real.new_zeros(B, 2, S, S), real.new_zeros(B, 2, hs, hs)
-    flow, flow_full, mask_full, T = real.new_zeros(B, 2, hs, hs), pif_full, None, T0
-    only_last = cfg.lookup == "shape" and net.pose_head is not None  # as SCFlow.forward(return_flows="last")
-    for k in range(iters):
-        look, look_full = (pif, pif_full) if cfg.lookup == "shape" else (flow, flow_full)
-        corr_feat = tm("lookup", lambda: corr(coords0 + look))
-        h, delta, mlog, up = tm("update", lambda: net.update(h, c, corr_feat, look))
-        flow = look + delta
-
-        def upsample():
-            mf = None if mlog is None else torch.sigmoid(upsample_bilinear(mlog, scale_values=False))
-            return net._upsample(look_full, delta, up), mf
-
-        if not only_last or k == iters - 1:
-            flow_full, mask_full = tm("upsample", upsample)
-        if net.pose_head is not None:
-            def head():
-                m = None if mlog is None else torch.sigmoid(mlog)
-                rot6d, d = net.pose_head(h, flow - pif, m, oidx)
-                return apply_pose_update(T, rot6d, d, detach_z=cfg.detach_z)
-
-            T = tm("pose_head", head)
-            need_full = not only_last or k + 1 == iters - 1
-            pif, pif_full = tm("pose_flow", lambda: (low_res_pose_flow(Xc, vc, uvc, K, T, hs),
-                                                     pose_induced_flow(X, fg, K, T) if need_full else pif_full))
-    if net.pose_head is None:
-        T = tm("pnp", lambda: pnp_step(net, flow_full, mask_full, X, fg, K, T0))
-    return T
+    with stage_timers(net, tm):
+        if isinstance(model, PFAOnce):
+            pnp = model.pnp
+            model.pnp = lambda *a: tm("pnp", lambda: pnp(*a))
+            try:
+                out = model(*inp, iters=iters, return_flows="last")
+            finally:
+                del model.pnp
+        else:
+            out = model(*inp, iters=iters, return_flows="last")
+    return out["poses"][-1]
 
 
 PER_ITERATION = ("lookup", "update", "upsample", "pose_head", "pose_flow")

@@ -358,3 +358,32 @@ def test_pnp_forward_wiring_recovers_pose_when_the_flow_is_exact():
     for T in out["poses"]:
         assert float((T[:, :3, 3] - T_t[:, :3, 3]).norm(dim=-1).max()) < 1.0
         assert float(geodesic_angle(T[:, :3, :3], T_t[:, :3, :3]).max()) < math.radians(0.5)
+
+
+@pytest.mark.parametrize("pose", ["gn", "pnp"])
+def test_each_pose_step_recovers_the_pose_from_an_exact_flow(pose):
+    """model/pose_step.py on its own: the step chosen at construction, called with one signature
+    step(frame, Iterate, T), solves the pose whose pose-induced flow equals the given flow (closed form)."""
+    from scflow.model.pose_step import GaussNewtonStep, Iterate, PnPStep, RegressorStep
+    from scflow.model.scflow import low_res_pose_flow
+
+    want = {"regressor": RegressorStep, "gn": GaussNewtonStep, "pnp": PnPStep}
+    for p, cls in want.items():
+        assert type(SCFlow(_tiny(pose=p)).pose_step) is cls
+    cfg = _tiny(pose=pose, gn_steps=10)
+    net = SCFlow(cfg).eval()
+    real, render, depth, K, T0, idx = _inputs(cfg)
+    T_t = T0.clone()
+    T_t[:, :3, :3] = axis_angle_to_matrix(torch.tensor([[0.0, 0.05, 0.02]])) @ T0[:, :3, :3]
+    T_t[:, :3, 3] += torch.tensor([3.0, -2.0, -15.0])
+    frame = net.pose_step.start(net.geometry(depth, K, T0, idx))
+    hs = cfg.crop_size // 8
+    flow_low = low_res_pose_flow(frame.Xc, frame.vc, frame.uvc, K, T_t, hs)
+    flow_full = pose_induced_flow(frame.X, frame.fg, K, T_t)
+    it = Iterate(h=None, flow=flow_low, pif=torch.zeros_like(flow_low), mask_low=None, flow_full=flow_full)
+    with torch.no_grad():
+        T = net.pose_step(frame, it, T0)
+    assert float((T[:, :3, 3] - T_t[:, :3, 3]).norm(dim=-1).max()) < 1.0
+    assert float(geodesic_angle(T[:, :3, :3], T_t[:, :3, :3]).max()) < math.radians(0.5)
+    # the initial pose was far from it
+    assert float((T0[:, :3, 3] - T_t[:, :3, 3]).norm(dim=-1).min()) > 10.0

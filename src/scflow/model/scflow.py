@@ -11,13 +11,11 @@ from torch import Tensor, nn
 
 from scflow.config import ModelConfig
 from scflow.errors import InputError
-from scflow.geometry import (apply_pose_update, depth_to_object_points, pixel_grid, pose_induced_flow, project,
-                             transform_points)
+from scflow.geometry import depth_to_object_points, pixel_grid, pose_induced_flow, project, transform_points
 from scflow.model.corr import CorrBlock
 from scflow.model.encoder import BasicEncoder
-from scflow.model.gauss_newton import cell_correspondences, cell_targets, gauss_newton_pose
-from scflow.model.pnp import PnPParams, pnp_poses
 from scflow.model.pose_head import PoseHead
+from scflow.model.pose_step import Frame, Iterate, fp32_geometry, pose_step_for
 from scflow.model.update import UpdateBlock, upsample_bilinear, upsample_convex
 
 
@@ -46,12 +44,6 @@ def low_res_pose_flow(Xc: Tensor, vc: Tensor, uv: Tensor, K: Tensor, T: Tensor, 
     return (f.reshape(B, h, h, 4, 2).mean(3) / 8.0).permute(0, 3, 1, 2)
 
 
-def _fp32_geometry(x: Tensor):
-    """Pose geometry runs in float32 even under bf16/fp16 autocast: half-precision matmuls round a ~1 m
-    translation by several mm and projections by pixels. A no-op without autocast."""
-    return torch.autocast(x.device.type, enabled=False)
-
-
 class SCFlow(nn.Module):
     """SCFlow(cfg). See forward."""
 
@@ -69,7 +61,7 @@ class SCFlow(nn.Module):
             self.pose_head = PoseHead(cfg.hidden_dim, cfg.crop_size // 8, cfg.pose_flow_dim,
                                       cfg.pose_mask_dim if cfg.mask_head else None, cfg.pose_conv_dim,
                                       cfg.pose_fc_dims, cfg.num_slots, cfg.pose_branches)
-        self.pnp_params = PnPParams(cfg.pnp_reproj_px, cfg.pnp_iters, cfg.pnp_max_points, cfg.pnp_min_points)
+        self.pose_step = pose_step_for(cfg, self.pose_head)  # step 6, chosen once (model/pose_step.py)
 
     def _check(self, real: Tensor, render: Tensor, depth0: Tensor, K: Tensor, T0: Tensor, obj_index: Tensor):
         B, S = real.shape[0], self.cfg.crop_size
@@ -117,97 +109,82 @@ class SCFlow(nn.Module):
         self._check(real, render, depth0, K, T0, obj_index)
         if return_flows not in (True, False, "last"):
             raise InputError("SCFlow.forward return_flows", f"must be True, False or 'last', got {return_flows!r}")
-        B, S = real.shape[0], cfg.crop_size
+        B, S, hs = real.shape[0], cfg.crop_size, cfg.crop_size // 8
+        step = self.pose_step
         if run_pnp is None:
             run_pnp = not self.training or cfg.lookup == "shape"
-        use_pnp = cfg.pose == "pnp" and bool(run_pnp)
-        # Shape-constraint lookup needs a pose at every iteration; without PnP (run_pnp=False) the PnP
-        # variants have none and look up along their own flow, as RAFT/PFA train.
-        shape_lookup = cfg.lookup == "shape" and (cfg.pose in ("regressor", "gn") or use_pnp)
+        if step.needs_full_flow and not run_pnp:
+            step = None  # PnP variants trained without PnP have no pose: they look up along their own flow
+        shape_lookup = cfg.lookup == "shape" and step is not None
+        only_last = return_flows == "last" and shape_lookup and not (step and step.needs_full_flow)
+
+        def full_at(k: int) -> bool:  # full-resolution flow (and mask) wanted at iteration k
+            return (k == iters - 1) if only_last else bool(return_flows) or bool(step and step.needs_full_flow)
 
         # 1. Features of both crops with one encoder call; context from the render only.
         f_render, f_real = self.fnet(torch.cat([render, real], 0)).chunk(2, 0)
-        ctx = self.cnet(render)
-        h = torch.tanh(ctx[:, :cfg.hidden_dim])
-        c = torch.relu(ctx[:, cfg.hidden_dim:])
+        h, c = self.context(render)
         # 2. All-pairs correlation pyramid, once.
-        corr = CorrBlock(f_render, f_real, cfg.corr_levels, cfg.corr_radius)
+        corr = self.correlation(f_render, f_real)
         # 3. Object coordinates of the rendered foreground, once (model frame, fixed through the loop).
-        K = K.to(real.dtype)
         T = T0.detach().to(real.dtype)
-        fg = depth0 > 0
-        with _fp32_geometry(real):
-            X = depth_to_object_points(depth0.to(real.dtype), K, T)
-        hs = S // 8
-        Xc, vc, uvc = cell_centre_points(X, fg)
-        only_last = return_flows == "last" and shape_lookup and not use_pnp
-        if cfg.pose == "gn":  # the solver's correspondences are fixed through the loop; only targets change
-            with _fp32_geometry(real):
-                Xg, coeff, base = cell_correspondences(Xc.float(), vc.float(), uvc.float())
-                w_cells = coeff.sum(2)
-
-        def full_at(k: int) -> bool:  # full-resolution flow (and mask) wanted at iteration k
-            return (k == iters - 1) if only_last else bool(return_flows) or use_pnp
+        frame = self.geometry(depth0.to(real.dtype), K.to(real.dtype), T, obj_index)
+        if step is not None:
+            frame = step.start(frame)
         coords0 = pixel_grid(hs, hs, real.device, real.dtype).permute(2, 0, 1)[None]  # (1,2,h,w)
         # Pose-induced flow of the current pose: zero at T0 (X was back-projected from it).
-        pif_full = real.new_zeros(B, 2, S, S)
-        pif = real.new_zeros(B, 2, hs, hs)
-        flow = real.new_zeros(B, 2, hs, hs)  # network flow F_k at 1/8
-        flow_full = pif_full
+        pif, pif_full = real.new_zeros(B, 2, hs, hs), real.new_zeros(B, 2, S, S)
+        flow, flow_full = real.new_zeros(B, 2, hs, hs), pif_full  # network flow F_k at 1/8, full res
         poses, flows, masks = [], [], []
-
         for k in range(iters):
-            full = full_at(k)
             # 4. Lookup centre: pose-induced flow (shape) or the accumulated own flow (free). Detached.
-            if shape_lookup:
-                look, look_full = pif.detach(), pif_full.detach()
-            else:
-                look, look_full = flow.detach(), flow_full.detach()
-            corr_feat = corr(coords0 + look)
+            look, look_full = ((pif, pif_full) if shape_lookup else (flow, flow_full))
+            look, look_full = look.detach(), look_full.detach()
             # 5. GRU update (hidden state NOT detached) -> residual flow, visibility mask.
-            h, delta, mask_logit, up_mask = self.update(h, c, corr_feat, look)
+            h, delta, mask_logit, up_mask = self.update(h, c, corr(coords0 + look), look)
             flow = look + delta                                    # intermediate flow F_k (1/8)
-            if full:
-                flow_full = self._upsample(look_full, delta, up_mask)  # (B,2,S,S)
+            mask_low = None if mask_logit is None else torch.sigmoid(mask_logit)
+            it = Iterate(h, flow, pif, mask_low)
+            if full_at(k):
+                it.flow_full = flow_full = self._upsample(look_full, delta, up_mask)  # (B,2,S,S)
                 flows.append(flow_full)
-            mask_low = None
-            if mask_logit is not None:
-                mask_low = torch.sigmoid(mask_logit)
-                if full:
-                    masks.append(torch.sigmoid(upsample_bilinear(mask_logit, scale_values=False)))
-            # 6. Pose from the intermediate flow.
-            if self.pose_head is not None:
-                # The regressor sees the flow relative to the current pose (= delta for the shape lookup).
-                resid = flow - pif.detach()
-                # Authors: the pose loss also trains the mask branch through the head (detach_mask=False).
-                m = None if mask_low is None else (mask_low.detach() if cfg.detach_mask else mask_low)
-                rot6d, d = self.pose_head(h, resid, m, obj_index)
-                with _fp32_geometry(real):
-                    T = apply_pose_update(T.detach(), rot6d.float(), d.float(), detach_z=cfg.detach_z)
-            elif cfg.pose == "gn":
-                # The pose whose pose-induced flow best matches the network's flow (model/gauss_newton.py);
-                # the pose loss reaches the flow and the visibility weights through the solve (with detached
-                # weights the GN pose followed bad flow: held-out ADD +16% instead of -0.3% after 300 tiny steps).
-                with _fp32_geometry(real):
-                    w = w_cells if mask_low is None else w_cells * mask_low.float().reshape(B, -1)
-                    T = gauss_newton_pose(T.detach().float(), Xg, cell_targets(base, flow.float()), w, K.float(),
-                                          steps=cfg.gn_steps, huber_px=cfg.gn_huber_px,
-                                          min_points=cfg.pnp_min_points, coeff=coeff).to(real.dtype)
-            elif use_pnp:
-                sel = fg
-                if masks:  # prefer pixels the mask head calls visible, if enough of them
-                    vis = fg & (masks[-1][:, 0] > 0.5)
-                    enough = vis.flatten(1).sum(1) >= cfg.pnp_min_points
-                    sel = torch.where(enough[:, None, None], vis, fg)
-                T, _ = pnp_poses(flow_full.detach(), X, sel, K, T.detach(), self.pnp_params)
-            else:
+                if mask_logit is not None:
+                    it.mask_full = torch.sigmoid(upsample_bilinear(mask_logit, scale_values=False))
+                    masks.append(it.mask_full)
+            if step is None:
                 continue
+            # 6. Pose from the intermediate flow (regressor, Gauss-Newton or PnP: model/pose_step.py).
+            T = step(frame, it, T)
             poses.append(T)
             # 7. New pose-induced flow from X under the new (detached) pose, for the next lookup.
-            with _fp32_geometry(real):
-                pif = low_res_pose_flow(Xc, vc, uvc, K, T.detach(), hs)
-                if k + 1 < iters and full_at(k + 1):
-                    pif_full = pose_induced_flow(X, fg, K, T.detach())
+            pif, pif_full = self.pose_flow(frame, T.detach(), full=k + 1 < iters and full_at(k + 1),
+                                           previous_full=pif_full)
         if not return_flows:
             flows, masks = [], []
         return {"poses": poses, "flows": flows, "masks": masks}
+
+    def correlation(self, f_render: Tensor, f_real: Tensor) -> CorrBlock:
+        """All-pairs correlation pyramid of the two feature maps (B,C,h,w); calling it looks up a window."""
+        return CorrBlock(f_render, f_real, self.cfg.corr_levels, self.cfg.corr_radius)
+
+    def context(self, render: Tensor) -> tuple[Tensor, Tensor]:
+        """render (B,3,S,S) -> GRU initial state h = tanh, context c = relu halves (B,hidden|context,h,w)."""
+        ctx = self.cnet(render)
+        return torch.tanh(ctx[:, :self.cfg.hidden_dim]), torch.relu(ctx[:, self.cfg.hidden_dim:])
+
+    def geometry(self, depth0: Tensor, K: Tensor, T: Tensor, obj_index: Tensor) -> Frame:
+        """Back-projected object coordinates of the render at T and their 1/8 cell samples (model/pose_step.Frame)."""
+        fg = depth0 > 0
+        with fp32_geometry(depth0):
+            X = depth_to_object_points(depth0, K, T)
+        Xc, vc, uvc = cell_centre_points(X, fg)
+        return Frame(X, fg, Xc, vc, uvc, K, obj_index)
+
+    def pose_flow(self, frame: Frame, T: Tensor, full: bool, previous_full: Tensor) -> tuple[Tensor, Tensor]:
+        """Pose-induced flow of pose T at 1/8 (B,2,h,w) and, when `full`, at full resolution (else the
+        previous full-resolution one is kept: nothing downstream reads it)."""
+        hs = self.cfg.crop_size // 8
+        with fp32_geometry(T):
+            pif = low_res_pose_flow(frame.Xc, frame.vc, frame.uvc, frame.K, T, hs)
+            pif_full = pose_induced_flow(frame.X, frame.fg, frame.K, T) if full else previous_full
+        return pif, pif_full
