@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "refine initial poses (BOP19 CSV from any method) on a BOP split; writes a BOP19 CSV"
+from scflow.commands import refine_image
+
+HELP = ("refine initial poses (BOP19 CSV from any method) on a BOP split; writes a BOP19 CSV (or: one image, "
+        "no BOP folder, with --image)")
 
 
 EPILOG = """Objects: a class-agnostic checkpoint (scflow train's default; the shipped demo refiner) has one
@@ -43,9 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("dataset", metavar="DATASET_DIR", nargs="?",
                    help="BOP dataset folder (needs models/ and SPLIT/*/rgb, SPLIT/*/scene_camera.json)")
-    p.add_argument("--split", default="test", help="split folder name, e.g. test, test_primesense (default test)")
-    p.add_argument("--init", metavar="INIT.csv", help="initial poses, BOP19 results CSV (required unless --merge)")
-    p.add_argument("--out", required=True, metavar="OUT.csv", help="refined poses, BOP19 results CSV")
+    p.add_argument("--split", default=None, help="split folder name, e.g. test, test_primesense (default test)")
+    p.add_argument("--init", metavar="INIT.csv", help="initial poses, BOP19 results CSV (required unless --merge); "
+                   "with --image: INIT.json, R and t in mm, or HappyPose's TWO (quaternion xyzw, t in metres)")
+    p.add_argument("--out", required=True, metavar="OUT.csv", help="refined poses, BOP19 results CSV; with --image: "
+                   "OUT.json")
     p.add_argument("--checkpoint", default="demo", metavar="PATH|demo",
                    help="checkpoint stem/.json/run folder, or a shipped name (default demo); class-agnostic "
                    "checkpoints refine any object id (see Objects below)")
@@ -68,23 +73,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="refine only shard I of N (see below); auto = from torchrun's RANK/WORLD_SIZE (default)")
     p.add_argument("--merge", nargs="+", default=None, metavar="SHARD.csv",
                    help="do not refine: merge these shard CSVs into --out (checked against --init if given)")
-
-
-def _install_sigterm():
-    """SIGTERM raises KeyboardInterrupt so the atomic writer removes its temp file and nothing is left."""
-    import signal
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    try:
-        return signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        return None
+    refine_image.add_arguments(p)  # --image --camera --mesh --viz: one image, no BOP folder
 
 
 def run(args: argparse.Namespace) -> int:
-    import signal
     import sys
     from pathlib import Path
 
@@ -95,13 +87,11 @@ def run(args: argparse.Namespace) -> int:
     from scflow.refine import Refiner, refine_estimates
     from scflow import shard as sh
 
+    if refine_image.wanted(args):
+        return refine_image.run(args)
+    # SIGTERM is scflow.cli's: it raises runtime.Terminated, so the atomic writers remove their temp files.
     if args.merge:
-        old = _install_sigterm()
-        try:
-            n = sh.merge_shard_csvs(args.out, args.merge, args.init)
-        finally:
-            if old is not None:
-                signal.signal(signal.SIGTERM, old)
+        n = sh.merge_shard_csvs(args.out, args.merge, args.init)
         print(f"merged {n} rows from {len(args.merge)} shard(s) -> {args.out}", file=sys.stderr)
         return 0
     if args.dataset is None or args.init is None:
@@ -117,36 +107,33 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
     if args.cycles < 1:
         raise InputError("--cycles", f"must be >= 1, got {args.cycles}")
+    if args.batch_size < 1:
+        raise InputError("--batch-size", f"must be >= 1, got {args.batch_size}")
     estimates = read_results_csv(init)
     rows = sh.shard_rows(estimates, spec)
     out_path = sh.shard_path(args.out, spec) if spec is not None and spec.launched else Path(args.out)
     check_output_file(out_path)  # before the work: a directory or unwritable path must not cost a whole run
     dataset = BopDataset(root)
-    split = dataset.split(args.split)
+    split = dataset.split(args.split or "test")
     models = Path(args.models) if args.models else Path(dataset.models_dir)
     if not models.is_dir():
         raise InputError(models, "models folder not found")
-    old = _install_sigterm()
-    try:
-        refiner = Refiner.from_checkpoint(args.checkpoint, meshes=models, device=sh.shard_device(args.device, spec),
-                                          iters=args.iters,
-                                          cycles=args.cycles, batch_size=args.batch_size,
-                                          memory_budget_mb=args.memory_mb,
-                                          precision=getattr(args, "precision", "fp32"),
-                                          channels_last=getattr(args, "channels_last", False),
-                                          compile=getattr(args, "compile", False))
-        mine = [estimates[r] for r in rows] if spec is not None else estimates
-        novel = refiner.check_objects([e.obj_id for e in mine], warn=lambda m: print(m, file=sys.stderr))
-        if novel:
-            print(f"note: checkpoint {args.checkpoint} was not trained on object(s) {novel}; it is class-agnostic, "
-                  "so it refines them as novel objects", file=sys.stderr)
-        refined, summary = refine_estimates(refiner, split, mine, progress=not args.no_progress,
-                                            where=str(init), warn=sh.shard_warn(rows) if spec else None)
-        write_results_csv(out_path, refined)
-        merged = sh.finish_launched(args.out, spec, init) if spec is not None and spec.launched else None
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
+    refiner = Refiner.from_checkpoint(args.checkpoint, meshes=models, device=sh.shard_device(args.device, spec),
+                                      iters=args.iters,
+                                      cycles=args.cycles, batch_size=args.batch_size,
+                                      memory_budget_mb=args.memory_mb,
+                                      precision=getattr(args, "precision", "fp32"),
+                                      channels_last=getattr(args, "channels_last", False),
+                                      compile=getattr(args, "compile", False))
+    mine = [estimates[r] for r in rows] if spec is not None else estimates
+    novel = refiner.check_objects([e.obj_id for e in mine], warn=lambda m: print(m, file=sys.stderr))
+    if novel:
+        print(f"note: checkpoint {args.checkpoint} was not trained on object(s) {novel}; it is class-agnostic, "
+              "so it refines them as novel objects", file=sys.stderr)
+    refined, summary = refine_estimates(refiner, split, mine, progress=not args.no_progress,
+                                        where=str(init), warn=sh.shard_warn(rows) if spec else None)
+    write_results_csv(out_path, refined)
+    merged = sh.finish_launched(args.out, spec, init) if spec is not None and spec.launched else None
     st = summary["stages_s"]
     print(f"refined {summary['refined']} of {summary['instances']} instances in {summary['images']} images "
           f"({summary['ms_per_object']:.1f} ms/object; crop {st['crop']:.2f} s, render {st['render']:.2f} s, "
