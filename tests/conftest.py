@@ -28,6 +28,23 @@ def write_block_models(d: Path) -> Path:
     return d
 
 
+def checkpoint_file(stem, key: str = "weights_file") -> Path:
+    """The tensor file of checkpoint `stem` (e.g. RUN/last) that its JSON names under `key` ("weights_file"
+    or "optimizer_file": training checkpoints use step-named files), else the inference default name."""
+    import json
+
+    stem = Path(stem)
+    doc = json.loads(stem.with_name(stem.name + ".json").read_text())
+    default = stem.name + (".safetensors" if key == "weights_file" else ".optim.safetensors")
+    return stem.with_name(doc.get(key, default))
+
+
+@pytest.fixture(scope="session")
+def weights_file():
+    """weights_file(stem) -> the weights file checkpoint `stem` names (checkpoint_file)."""
+    return checkpoint_file
+
+
 @pytest.fixture(scope="module")
 def block_models(tmp_path_factory) -> Path:
     """write_block_models in a fresh folder, once per test module."""

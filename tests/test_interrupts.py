@@ -134,8 +134,9 @@ def test_refine_interrupted_keeps_previous_output(refine_setup, tmp_path, sig):
     p.p.send_signal(sig)
     rc = p.finish()
     assert progress() < n_rows, "refine finished before the signal: the test did not interrupt it"
-    assert rc in (130, 143), p.stderr()[-2000:]
-    assert "interrupted" in p.stderr() or "terminated" in p.stderr()
+    want_rc, word = (130, "interrupted") if sig == signal.SIGINT else (143, "terminated")
+    assert rc == want_rc, p.stderr()[-2000:]  # SIGTERM is 143 like an untrapped one, Ctrl-C 130
+    assert f"scflow refine: {word}" in p.stderr()
     assert out.read_text() == previous  # the previous file, untouched
     assert _temp_files(tmp_path) == []
     # Without a previous file an interruption leaves nothing at all.
@@ -144,7 +145,7 @@ def test_refine_interrupted_keeps_previous_output(refine_setup, tmp_path, sig):
              "--batch-size", "1", "--iters", "2")
     p.wait_for(lambda: progress() >= 1, what="refine progress")
     p.p.send_signal(sig)
-    assert p.finish() in (130, 143)
+    assert p.finish() == want_rc
     assert not out2.exists() and (not out2.parent.exists() or list(out2.parent.iterdir()) == [])
 
 
@@ -175,7 +176,7 @@ def test_synth_interrupted_then_resumed_gives_the_same_bytes(block_models, synth
     p.wait_for(lambda: rgb.is_dir() and len(list(rgb.glob("*.png"))) >= 4, what="4 synth images")
     p.p.send_signal(sig)
     rc = p.finish()
-    assert rc in (130, 143), p.stderr()[-2000:]
+    assert rc == (130 if sig == signal.SIGINT else 143), p.stderr()[-2000:]
     assert _temp_files(out) == [], "an interrupted synth left temp files"
     gt = load_scene_gt(out / "train" / "000000" / "scene_gt.json")
     done = sorted(gt)
@@ -205,10 +206,8 @@ def train_data(tmp_path_factory, block_models):
 STEPS = 10
 
 
-def test_train_sigkilled_at_random_step_resumes_to_the_same_weights(train_data, tmp_path, one_thread):
+def test_train_sigkilled_at_random_step_resumes_to_the_same_weights(train_data, tmp_path, one_thread, weights_file):
     from safetensors.torch import load_file
-
-    from scflow.checkpoint import weights_path
 
     from scflow.cli import main
     from scflow.train import TrainOptions, train
@@ -234,7 +233,7 @@ def test_train_sigkilled_at_random_step_resumes_to_the_same_weights(train_data, 
     assert main([*map(str, args), "--out", str(run), "--resume"]) == 0
     train(TrainOptions(data=[str(train_data)], out=str(tmp_path / "ref"), config="tiny", steps=STEPS, batch_size=2,
                        seed=4, renderer="torch", progress=False, checkpoint_every=1, log_every=1))
-    wa, wb = load_file(weights_path(tmp_path / "ref" / "last")), load_file(weights_path(run / "last"))
+    wa, wb = load_file(weights_file(tmp_path / "ref" / "last")), load_file(weights_file(run / "last"))
     assert wa.keys() == wb.keys()
     diff = max(float((wa[k].double() - wb[k].double()).abs().max()) for k in wa)
     assert diff <= 1e-6, f"killed at step {killed_at}: max weight difference {diff}"

@@ -95,10 +95,8 @@ def test_a_100_step_tiny_run_beats_zero_flow_on_heldout_pairs(tmp_path, one_thre
     assert res.val["epe_px"] < 0.99 * res.val["epe0_px"]
 
 
-def test_resume_gives_the_uninterrupted_weights(tmp_path, one_thread):
+def test_resume_gives_the_uninterrupted_weights(tmp_path, one_thread, weights_file):
     from safetensors.torch import load_file
-
-    from scflow.checkpoint import weights_path
 
     pretrain(_opts(tmp_path / "A", steps=20))
     pretrain(_opts(tmp_path / "B", steps=20, stop_after=10))
@@ -110,7 +108,7 @@ def test_resume_gives_the_uninterrupted_weights(tmp_path, one_thread):
         pretrain(_opts(tmp_path / "B", steps=20, lr=1e-3, resume=True))
     res = pretrain(_opts(tmp_path / "B", steps=None, batch_size=None, resume=True))  # the checkpoint's values
     assert res.step == 20
-    wa, wb = load_file(weights_path(tmp_path / "A" / "last")), load_file(weights_path(tmp_path / "B" / "last"))
+    wa, wb = load_file(weights_file(tmp_path / "A" / "last")), load_file(weights_file(tmp_path / "B" / "last"))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     ra = list(csv.DictReader(open(tmp_path / "A" / "metrics.csv")))
     rb = list(csv.DictReader(open(tmp_path / "B" / "metrics.csv")))
@@ -162,7 +160,7 @@ def test_cli_pretrain_flow_and_bad_input(tmp_path, capsys, one_thread):
                          (["--backgrounds", str(tmp_path / "none")], "folder does not exist"),
                          (["--objects-from", str(tmp_path)], "no obj_XXXXXX.ply models"),
                          (["--config", "huge"], "unknown preset 'huge'"),
-                         (["--device", "tpu"], "--device: must be auto, cpu or cuda")):
+                         (["--device", "tpu"], "device: unknown device 'tpu'")):
         out = str(tmp_path / f"bad{len(needle)}")
         assert main(["pretrain-flow", "--out", out, "--steps", "2", "--no-progress", *argv]) == 2
         err = capsys.readouterr().err.strip()

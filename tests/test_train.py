@@ -173,10 +173,8 @@ def _opts(root, out, **kw):
     return TrainOptions(**base)
 
 
-def test_resume_gives_the_uninterrupted_weights(dataset_root, tmp_path, one_thread):
+def test_resume_gives_the_uninterrupted_weights(dataset_root, tmp_path, one_thread, weights_file):
     from safetensors.torch import load_file
-
-    from scflow.checkpoint import weights_path
 
     from scflow.train import train
 
@@ -189,13 +187,13 @@ def test_resume_gives_the_uninterrupted_weights(dataset_root, tmp_path, one_thre
         train(_opts(dataset_root, tmp_path / "b", resume=True, steps=9))
     r2 = train(_opts(dataset_root, tmp_path / "b", resume=True))
     assert r2.step == 6
-    wa, wb = load_file(weights_path(tmp_path / "a" / "last")), load_file(weights_path(tmp_path / "b" / "last"))
+    wa, wb = load_file(weights_file(tmp_path / "a" / "last")), load_file(weights_file(tmp_path / "b" / "last"))
     assert wa.keys() == wb.keys()
     diff = max(float((wa[k].double() - wb[k].double()).abs().max()) for k in wa)
     assert diff <= 1e-6
     # A fresh run differs, so the comparison above has teeth (training really changes the weights).
     w0 = train(_opts(dataset_root, tmp_path / "c", stop_after=1))
-    wc = load_file(weights_path(tmp_path / "c" / "last"))
+    wc = load_file(weights_file(tmp_path / "c" / "last"))
     assert max(float((wa[k].double() - wc[k].double()).abs().max()) for k in wa) > 1e-4 and w0.step == 1
     # metrics.csv of the resumed run reads as one run: steps 1..6, once each.
     rows = list(csv.DictReader(open(tmp_path / "b" / "metrics.csv")))
@@ -377,7 +375,7 @@ def test_init_from_another_crop_size_keeps_what_the_pose_head_computes(one_threa
     that repeats each old cell it computes the old output exactly (a closed form, not a tolerance)."""
     from scflow.checkpoint import load_checkpoint
     from scflow.model.scflow import SCFlow
-    from scflow.train import _resize_flat_fc, init_weights_from
+    from scflow.init_from import _resize_flat_fc, init_weights_from
 
     src, cfg, _ = load_checkpoint(TINY_PRETRAINED, "cpu")
     big_cfg = dataclasses.replace(cfg, crop_size=128)

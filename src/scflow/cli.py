@@ -35,37 +35,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C so that `finally` blocks and atomic writers clean up (Python's default
-    SIGTERM action kills the process on the spot, leaving temp files and unflushed resume state)."""
-
-
-def _on_sigterm(signum, frame):
-    raise Terminated
-
-
-def _install_sigterm():
-    import signal
-
-    try:
-        return signal.signal(signal.SIGTERM, _on_sigterm)
-    except ValueError:  # not the main thread (e.g. called from a worker thread): keep the default
-        return None
-
-
 def main(argv: list[str] | None = None) -> int:
-    import signal
-
     from scflow.errors import ScflowError
+    from scflow.runtime import Terminated, sigterm_raises
 
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    old = _install_sigterm()
     try:
-        return int(args._run(args) or 0)
+        with sigterm_raises():
+            return int(args._run(args) or 0)
     except ScflowError as err:
         print(f"scflow {args.command}: error: {err}", file=sys.stderr)
         return 2
@@ -75,9 +56,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scflow {args.command}: {'terminated' if term else 'interrupted'}" + (f"; {note}" if note else ""),
               file=sys.stderr)
         return 143 if term else 130
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":

@@ -141,7 +141,8 @@ class TrainConfig:
     hsv_jitter: tuple = (0.02, 0.3, 0.3)  # max |dh| (fraction of a turn), relative s, v jitter
     noise_std: float = 0.02               # Gaussian pixel noise (images in [0,1])
     p_blur: float = 0.2
-    amp: str = "none"                     # "none" | "bf16" (CPU AMX / GPU)
+    amp: str = "none"                     # network autocast: "none" (fp32) | "bf16" (CPU AMX / GPU) | "fp16" (CUDA, with
+                                          # a GradScaler); set from `scflow train --precision` (runtime.py)
     seed: int = 0
     num_workers: int = 0
     log_every: int = 50
@@ -159,8 +160,8 @@ class TrainConfig:
             raise InputError("config.pose_loss", f"must be 'points' or 'disentangled', got {self.pose_loss!r}")
         if self.pose_norm not in ("l1", "l2"):
             raise InputError("config.pose_norm", f"must be 'l1' or 'l2', got {self.pose_norm!r}")
-        if self.amp not in ("none", "bf16"):
-            raise InputError("config.amp", f"must be 'none' or 'bf16', got {self.amp!r}")
+        if self.amp not in ("none", "bf16", "fp16"):
+            raise InputError("config.amp", f"must be 'none', 'bf16' or 'fp16', got {self.amp!r}")
 
 
 def _cpu_model() -> ModelConfig:

@@ -121,16 +121,6 @@ class PretrainResult:
     val: dict | None
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        raise InputError("--device", f"must be auto, cpu or cuda, got {name!r}")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device", "cuda requested but torch sees no CUDA device")
-    return torch.device(name)
-
-
 def _check_options(opts: PretrainOptions) -> None:
     for name in ("steps", "batch_size"):
         v = getattr(opts, name)
@@ -204,10 +194,11 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
     from scflow import checkpoint as ckpt
     from scflow.data import make_loader
     from scflow.model.scflow import SCFlow
-    from scflow.train import cpu_seconds, one_cycle, step_seed
+    from scflow.runtime import cpu_seconds, resolve_device
+    from scflow.train import one_cycle, step_seed
 
     _check_options(opts)
-    device = _device(opts.device)
+    device = resolve_device(opts.device)
     out_dir = Path(opts.out)
     stem = out_dir / "last"
     has_ckpt = (out_dir / "last.json").is_file()
@@ -324,8 +315,8 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
 
 
 def _metrics_log(path: Path, start: int):
-    """scflow.train.MetricsLog (same resume rule: rows past the checkpoint are dropped) with exactly the
+    """scflow.metrics_log.MetricsLog (same resume rule: rows past the checkpoint are dropped) with exactly the
     columns PRETRAIN_FIELDS, so rows without a validation share the header of rows with one."""
-    from scflow.train import MetricsLog
+    from scflow.metrics_log import MetricsLog
 
     return MetricsLog(path, start, PRETRAIN_FIELDS, fixed=True)

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from scflow.errors import CheckpointError, InputError, ScflowError
+from scflow.runtime import PRECISIONS, autocast, check_precision, resolve_device  # noqa: F401 (re-exported)
 
 # Below this many pixels of the projected box inside the image a crop holds no usable evidence.
 MIN_VISIBLE_AREA_PX = 100.0
@@ -50,19 +51,6 @@ class RefineResult:
     reasons: list[str | None]
     instance_time: Tensor
     timings: dict[str, float] = field(default_factory=dict)
-
-
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    """'auto' -> CUDA when available, else CPU; 'cuda' without a GPU is an InputError."""
-    name = str(device)
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device", f"'{name}' requested but no CUDA device is available")
-    try:
-        return torch.device(name)
-    except RuntimeError:
-        raise InputError("--device", f"unknown device '{name}' (use auto, cpu or cuda)") from None
 
 
 def instance_problems(points: Tensor, T: Tensor, K: Tensor, hw: Tensor,
@@ -110,7 +98,7 @@ def chunk_size(batch_size: int, crop_size: int, memory_budget_mb: float | None =
     The estimate is dominated by the all-pairs correlation pyramid, (S/8)^4 floats times 4/3 for the
     levels, plus about 2 kB of feature/activation memory per crop pixel (inference, no autograd)."""
     if batch_size < 1:
-        raise InputError("--batch-size", f"must be >= 1, got {batch_size}")
+        raise InputError("batch_size", f"must be >= 1, got {batch_size}")
     if memory_budget_mb is None:
         return batch_size
     n8 = (crop_size / 8) ** 2
@@ -161,24 +149,6 @@ def _as_image(img) -> Tensor:
     return t / 255.0 if a.dtype == np.uint8 else t
 
 
-PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-
-
-def check_precision(precision: str, device: torch.device) -> str:
-    """Validate a --precision value for `device`: fp32 | bf16 | fp16 (fp16 on CUDA only)."""
-    if precision not in PRECISIONS:
-        raise InputError("--precision", f"unknown precision {precision!r} (use fp32, bf16 or fp16)")
-    if precision == "fp16" and device.type != "cuda":
-        raise InputError("--precision", "fp16 needs a CUDA device; use bf16 (CPUs with AMX/AVX512-BF16) or fp32")
-    return precision
-
-
-def autocast(device: torch.device, precision: str):
-    """Autocast context of the network for `precision` (a disabled one for fp32)."""
-    dtype = PRECISIONS[precision]
-    return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
-
-
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -222,7 +192,7 @@ class Refiner:
         self.iters = int(iters if iters is not None else getattr(model_cfg, "iters", 8))
         self.cycles = int(cycles)
         if self.iters < 1 or self.cycles < 1:
-            raise InputError("--iters/--cycles", f"must be >= 1, got iters={self.iters}, cycles={self.cycles}")
+            raise InputError("iters/cycles", f"must be >= 1, got iters={self.iters}, cycles={self.cycles}")
         self.crop_size = int(getattr(model_cfg, "crop_size", 256))
         self.batch_size = chunk_size(batch_size, self.crop_size, memory_budget_mb)
         self.crop_scale = float(crop_scale)

@@ -9,7 +9,6 @@ writes checkpoints, metrics and the progress bar.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -21,10 +20,10 @@ from pathlib import Path
 import torch
 
 # TrainingError lives in errors; still importable from here
-from scflow.errors import CheckpointError, InputError, TrainingError
-
-METRIC_FIELDS = ["step", "loss", "lr", "add_mm", "add0_mm", "steps_per_s", "elapsed_s", "cpu_s"]
-VAL_FIELDS = ["step", "crops", "elapsed_s", "cpu_s", "val_cpu_s"]
+from scflow.errors import InputError, TrainingError
+from scflow.init_from import init_weights_from
+from scflow.metrics_log import VAL_FIELDS, MetricsLog
+from scflow.runtime import Dist, autocast, check_precision, cpu_seconds, setup_distributed
 
 
 @dataclass
@@ -45,8 +44,7 @@ class TrainOptions:
     cache_mb: float = 2048.0              # decoded training images kept in memory per process (data.ImageCache)
     split: str = "train"
     device: str = "auto"
-    bf16: bool = False
-    amp: bool = True                      # fp16 autocast + GradScaler on CUDA (unless bf16)
+    precision: str = "auto"               # runtime.py: auto (fp16 + GradScaler on CUDA, fp32 on CPU) | fp32 | bf16 | fp16
     objects: list[int] | None = None
     renderer: str = "auto"
     min_visib: float = 0.2
@@ -76,36 +74,6 @@ class TrainResult:
 
 
 # ------------------------------------------------------------------------------------------ set-up
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-    device: torch.device = torch.device("cpu")
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device: str = "auto") -> Dist:
-    """Read torchrun's environment; init the process group (nccl on CUDA, gloo on CPU) when world > 1."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise InputError("--device", f"must be auto, cpu or cuda, got {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device", "cuda requested but torch sees no CUDA device")
-    dev = torch.device(f"cuda:{local}" if device == "cuda" and world > 1 else device)
-    if dev.type == "cuda":
-        torch.cuda.set_device(dev)
-    if world > 1 and not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-    return Dist(rank, world, local, dev)
-
-
 def one_cycle(optimizer: torch.optim.Optimizer, tc, steps: int):
     """The paper's schedule scaled to `steps`: 5% warm-up to lr, then linear anneal (no momentum cycling).
 
@@ -115,25 +83,6 @@ def one_cycle(optimizer: torch.optim.Optimizer, tc, steps: int):
     pct = min(max(float(tc.pct_start), 2.0 / total), 0.5)
     return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=tc.lr, total_steps=total, pct_start=pct,
                                                anneal_strategy="linear", cycle_momentum=False)
-
-
-def cpu_seconds() -> float:
-    """CPU time of this process (all threads: torch, llvmpipe) plus its DataLoader workers, live or ended."""
-    import resource
-
-    total = time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime + \
-        resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
-    try:
-        import multiprocessing
-
-        tick = os.sysconf("SC_CLK_TCK")
-        for child in multiprocessing.active_children():
-            with open(f"/proc/{child.pid}/stat") as f:
-                parts = f.read().rsplit(")", 1)[1].split()
-            total += (int(parts[11]) + int(parts[12])) / tick  # utime, stime
-    except (OSError, ValueError, IndexError):
-        pass
-    return total
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -151,8 +100,6 @@ def resolve_configs(opts: TrainOptions):
         v = getattr(opts, name)
         if v is not None:
             upd[key] = v
-    if opts.bf16:
-        upd["amp"] = "bf16"
     upd["num_workers"] = opts.workers
     tc = dataclasses.replace(tc, **upd)
     if tc.steps < 1 or tc.batch_size < 1:
@@ -220,127 +167,41 @@ def evaluate(model, batches: list[dict], renderer, objects, mcfg, device) -> dic
             "epe0_px": sum(f0) / len(f0), "epe_px": sum(f1) / len(f1)}
 
 
-# ------------------------------------------------------------------------------------------ logging
-class MetricsLog:
-    """RUN/metrics.csv (rank 0): `lead` columns (METRIC_FIELDS) then, unless `fixed`, one column per further
-    key of the first row (the loss components; header fixed by that row), plus TensorBoard when
-    `tensorboard` and it is installed. On resume, rows past the checkpoint's step are dropped so the file
-    reads as one uninterrupted run. RUN/val.csv uses it with VAL_FIELDS and no TensorBoard."""
+# ------------------------------------------------------------------------------------------ set-up of a run
+@dataclass
+class Run:
+    """What one training run holds, new or resumed (`setup_run`)."""
 
-    def __init__(self, path: Path, start_step: int, lead: list[str] = METRIC_FIELDS, fixed: bool = False,
-                 tensorboard: bool = True):
-        from scflow.io_utils import atomic_path
+    opts: TrainOptions
+    dist: Dist
+    out_dir: Path
+    mcfg: object                 # ModelConfig (object_ids filled in)
+    tc: object                   # TrainConfig
+    objects: object              # data.ObjectSet
+    meshes: dict
+    dataset: object              # data.CropDataset
+    model: torch.nn.Module       # DDP-wrapped when world > 1
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    scaler: torch.amp.GradScaler
+    autocast: object             # () -> context manager
+    start: int                   # first step to run
+    end: int                     # one past the last step of this call (stop_after)
+    resumed_from: dict | None    # the checkpoint's "extra" (time, CPU, best validation) when resuming
+    meta: dict                   # what every checkpoint records besides the weights
 
-        self.path, self.fields, rows = path, None, []
-        self.lead, self.fixed = list(lead), fixed
-        if start_step > 0 and path.is_file():
-            with open(path, newline="") as f:
-                r = csv.DictReader(f)
-                self.fields = r.fieldnames
-                rows = [x for x in r if str(x.get("step", "")).isdigit() and int(x["step"]) <= start_step]
-        with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
-            if self.fields:
-                w = csv.DictWriter(f, fieldnames=self.fields)
-                w.writeheader()
-                w.writerows(rows)
-        self.f = open(path, "a", newline="")
-        self.w = None if not self.fields else csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
-        self.tb = None
-        try:
-            if tensorboard:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.tb = SummaryWriter(str(path.parent / "tb"), purge_step=start_step or None)
-        except Exception:  # tensorboard not installed: CSV only
-            self.tb = None
-
-    def write(self, row: dict) -> None:
-        if self.w is None:
-            self.fields = self.lead + ([] if self.fixed else sorted(k for k in row if k not in self.lead))
-            self.w = csv.DictWriter(self.f, fieldnames=self.fields, extrasaction="ignore")
-            self.w.writeheader()
-        self.w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-        self.f.flush()
-        if self.tb is not None:
-            for k, v in row.items():
-                if k != "step" and isinstance(v, (int, float)):
-                    self.tb.add_scalar(k, v, int(row["step"]))
-
-    def close(self) -> None:
-        self.f.close()
-        if self.tb is not None:
-            self.tb.close()
+    @property
+    def stem(self) -> Path:
+        return self.out_dir / "last"
 
 
-# Fields that do not change the weights' shapes or meaning: an ablation variant may start from another's.
-_VARIANT_FIELDS = {"name", "lookup", "pose", "iters", "pnp_reproj_px", "pnp_iters", "pnp_max_points",
-                   "pnp_min_points", "detach_mask"}
-
-
-def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
-    """Copy the weights of checkpoint `path` into `model` (built from mcfg) for --init-from.
-
-    The architectures must agree on every ModelConfig field but the variant switches (_VARIANT_FIELDS)
-    and crop_size; the pose head is copied when both have one, and left at its identity initialisation
-    when only the model has one (a PnP checkpoint as the start of a regressor run). Every convolution is
-    resolution-free; only the pose head's first FC layer sees the crop size (it flattens the trunk's
-    s x s map), and is carried over by `_resize_flat_fc`. Raises CheckpointError otherwise."""
-    from scflow import checkpoint as ckpt
-    from scflow.config import config_to_dict
-
-    # Same resolution as `scflow refine --checkpoint`: a stem, a .json, a run folder or a shipped name (demo).
-    net, src_cfg, _ = ckpt.load_model_for_inference(path, "cpu")
-    a, b = config_to_dict(src_cfg)["model"], config_to_dict(mcfg)["model"]
-    same = set(_VARIANT_FIELDS) | {"crop_size"} | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
-    diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
-    if diff:
-        raise CheckpointError(str(path), f"--init-from: architecture differs from the requested one in "
-                                         f"{', '.join(diff)}")
-    src = {k: v for k, v in net.state_dict().items()
-           if not (k.startswith("pose_head.") and model.pose_head is None)}
-    own = model.state_dict()
-    for k, v in list(src.items()):
-        if k in own and own[k].shape != v.shape and k.startswith("pose_head.") and k.endswith("fc.0.weight"):
-            src[k] = _resize_flat_fc(v, own[k].shape, mcfg.pose_conv_dim)
-    missing, unexpected = model.load_state_dict(src, strict=False)
-    bad = [k for k in list(missing) + list(unexpected) if not k.startswith("pose_head.")]
-    if bad:
-        raise CheckpointError(str(path), f"--init-from: weights do not fit ({bad[:3]})")
-
-
-def _resize_flat_fc(w: torch.Tensor, shape: torch.Size, channels: int) -> torch.Tensor:
-    """A Linear weight (out, C*s*s) over a flattened (C,s,s) map -> (out, C*n*n) for an n x n map.
-
-    Each new spatial cell takes the weight of the old cell it falls in, divided by the cells per old
-    cell: on a map that is constant within each old cell the layer gives the old output, so a head
-    trained at one crop size starts a run at another where it left off, not from scratch."""
-    out, s2, n2 = w.shape[0], w.shape[1] // channels, shape[1] // channels
-    s, n = round(s2 ** 0.5), round(n2 ** 0.5)
-    if s * s * channels != w.shape[1] or n * n * channels != shape[1] or out != shape[0]:
-        raise CheckpointError("--init-from", f"pose head FC {tuple(w.shape)} cannot be resized to {tuple(shape)}")
-    src = _nearest_source(s, n).flatten()                       # (n*n,) old cell of each new cell
-    count = torch.bincount(src, minlength=s * s).to(w.dtype)    # new cells per old cell
-    return (w.reshape(out, channels, s * s)[:, :, src] / count[src]).reshape(shape)
-
-
-def _nearest_source(s: int, n: int) -> torch.Tensor:
-    """(n,n) long: the index of the old s x s cell each new cell copies under nearest interpolation."""
-    idx = torch.nn.functional.interpolate(torch.arange(s * s, dtype=torch.float32).reshape(1, 1, s, s),
-                                          size=(n, n), mode="nearest")
-    return idx.reshape(n, n).long()
-
-
-# ------------------------------------------------------------------------------------------ the loop
-def train(opts: TrainOptions) -> TrainResult:
-    """Run (or resume) training as described by `opts`; returns where it stopped."""
+def setup_run(opts: TrainOptions) -> Run:
+    """Configs, data, model, optimiser and schedule of a new run, or of a resumed one from RUN/last."""
     from contextlib import nullcontext
 
-    from tqdm import tqdm
-
     from scflow import checkpoint as ckpt
-    from scflow.data import CropDataset, build_index, build_objects, make_loader, open_sources, renderer_for
+    from scflow.data import CropDataset, build_index, build_objects, open_sources
     from scflow.model.scflow import SCFlow
-    from scflow.validate import is_better
 
     if not opts.data:
         raise InputError("--data", "give at least one BOP dataset folder")
@@ -364,6 +225,9 @@ def train(opts: TrainOptions) -> TrainResult:
     if novel and not mcfg.class_agnostic:
         raise InputError("--novel-objects", "needs a class-agnostic model (per-object pose heads cannot "
                                             "refine objects they were not trained on)")
+    # Precision is this command's choice, also on resume: it does not change what the weights mean.
+    precision = check_precision(opts.precision, dist.device, allow_auto=True)
+    tc = dataclasses.replace(tc, amp={"fp32": "none"}.get(precision, precision))
 
     datasets, sources = open_sources(opts.data, opts.split)
     objects, meshes = build_objects(datasets, objects_ids, n_points=tc.n_points)
@@ -376,7 +240,7 @@ def train(opts: TrainOptions) -> TrainResult:
     model = SCFlow(mcfg).to(dist.device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     scheduler = one_cycle(optimizer, tc, tc.steps)
-    scaler = torch.amp.GradScaler("cuda", enabled=dist.device.type == "cuda" and opts.amp and tc.amp != "bf16")
+    scaler = torch.amp.GradScaler("cuda", enabled=dist.device.type == "cuda" and tc.amp == "fp16")
     start = 0
     if opts.init_from and not resuming:
         init_weights_from(model, opts.init_from, mcfg)
@@ -391,145 +255,194 @@ def train(opts: TrainOptions) -> TrainResult:
         ids = [dist.local_rank] if dist.device.type == "cuda" else None
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
 
-    if dist.device.type == "cuda":
-        dtype = torch.bfloat16 if tc.amp == "bf16" else torch.float16
-        enabled = opts.amp or tc.amp == "bf16"
-        autocast_ctx = (lambda: torch.autocast("cuda", dtype=dtype)) if enabled else nullcontext
-    else:
-        autocast_ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if tc.amp == "bf16" else nullcontext
-
+    precision = {"none": "fp32"}.get(tc.amp, tc.amp)
+    autocast_ctx = nullcontext if precision == "fp32" else (lambda: autocast(dist.device, precision))
     end = tc.steps if opts.stop_after is None else min(tc.steps, start + int(opts.stop_after))
-    # Workers fork when the iterator is created, i.e. here, before the renderer's lazy GL context exists.
-    loader = make_loader(dataset, tc.batch_size, start, end, opts.workers, dist.rank, dist.world)
-    it = iter(loader)
-    renderer = renderer_for(objects, meshes, opts.renderer,
-                            device=str(dist.device) if opts.renderer != "gl" else "cpu")
-
     meta = {"object_ids": objects.obj_ids, "diameters": objects.diameters, "symmetric": objects.symmetric,
             "train_config": dataclasses.asdict(tc), "novel_objects": novel}
-    log = MetricsLog(out_dir / "metrics.csv", start) if dist.main else None
-    # Time and CPU spent accumulate across resumes, so a log says what a model cost.
-    prev = (doc or {}).get("extra", {}) if resuming else {}
-    base_elapsed, base_cpu = float(prev.get("elapsed_s", 0.0)), float(prev.get("cpu_s", 0.0))
-    val_cpu = float(prev.get("val_cpu_s", 0.0))
-    best = prev.get("best_val")
-    heldout = val_log = None
-    if opts.val_data and dist.main:
-        from scflow.validate import HeldOut
+    return Run(opts, dist, out_dir, mcfg, tc, objects, meshes, dataset, model, optimizer, scheduler, scaler,
+               autocast_ctx, start, end, (doc or {}).get("extra", {}) if resuming else None, meta)
 
-        heldout = HeldOut(opts.val_data, opts.val_split, objects, mcfg.crop_size, tc, n=opts.val_n,
-                          min_visib=opts.min_visib)
-        val_log = MetricsLog(out_dir / "val.csv", start, VAL_FIELDS, tensorboard=False)
-    cpu0 = cpu_seconds()
 
-    def run_cpu() -> float:  # training CPU seconds of the whole run so far (validation excluded)
-        return base_cpu + cpu_seconds() - cpu0 - (val_cpu - float(prev.get("val_cpu_s", 0.0)))
+class Clock:
+    """Wall time and training CPU time of the whole run, accumulated across resumes (so a log says what a
+    model cost); validation CPU is counted apart and excluded from the training CPU."""
 
-    def validate(step: int) -> None:
-        nonlocal val_cpu, best
+    def __init__(self, resumed_from: dict | None):
+        prev = resumed_from or {}
+        self.base_elapsed, self.base_cpu = float(prev.get("elapsed_s", 0.0)), float(prev.get("cpu_s", 0.0))
+        self.val_cpu = self.val_cpu0 = float(prev.get("val_cpu_s", 0.0))
+        self.t0, self.cpu0 = time.perf_counter(), cpu_seconds()
+
+    def elapsed(self) -> float:
+        return self.base_elapsed + time.perf_counter() - self.t0
+
+    def train_cpu(self) -> float:
+        return self.base_cpu + cpu_seconds() - self.cpu0 - (self.val_cpu - self.val_cpu0)
+
+
+@dataclass
+class Progress:
+    """Where the loop is, for the interrupt handler: steps completed, inside an update, last checkpoint."""
+
+    completed: int
+    last_saved: int | None
+    updating: bool = False
+
+
+# ------------------------------------------------------------------------------------------ one training step
+def train_step(run: Run, renderer, batch: dict, step: int, progress: Progress) -> dict[str, float]:
+    """Forward, loss, NaN guard (all ranks agree), backward, clip, optimiser and schedule step.
+    -> {loss, add_mm, add0_mm, lr, <loss components>} of this step."""
+    from scflow.data import points_error
+
+    model, tc, dist = run.model, run.tc, run.dist
+    out, _, depth0, b = forward_batch(model, batch, renderer, run.objects, run.mcfg, dist.device, run.autocast)
+    loss, parts = compute_loss(out, b, depth0, tc, pose_loss=run.mcfg.pose in ("regressor", "gn"))
+    bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=dist.device)
+    if dist.world > 1:
+        torch.distributed.all_reduce(bad)
+    if bad.item() > 0:
+        kept = f"{run.stem}.json (step {progress.last_saved})" if progress.last_saved is not None else "none written yet"
+        comp = ", ".join(f"{k}={v:.4g}" for k, v in parts.items())
+        raise TrainingError(f"step {step}: loss is {float(loss.detach())} ({comp}); training stopped, "
+                            f"last good checkpoint kept: {kept}")
+    run.optimizer.zero_grad(set_to_none=True)
+    run.scaler.scale(loss).backward()
+    run.scaler.unscale_(run.optimizer)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+    lr_used = run.scheduler.get_last_lr()[0]
+    progress.updating = True  # an interrupt from here to the end of the update leaves no consistent state
+    run.scaler.step(run.optimizer)
+    run.scaler.update()
+    run.scheduler.step()
+    progress.completed, progress.updating = step + 1, False
+    with torch.no_grad():
+        add = float(points_error(out["poses"][-1], b["T_gt"], b["points"]).mean()) if out["poses"] else math.nan
+        add0 = float(points_error(b["T0"], b["T_gt"], b["points"]).mean())
+    return {"loss": float(loss.detach()), "add_mm": add, "add0_mm": add0, "lr": lr_used, **parts}
+
+
+# ------------------------------------------------------------------------------------------ checkpoints, validation
+class Keeper:
+    """What rank 0 writes besides metrics: RUN/last (weights, optimiser, schedule, RNG-free state, time and CPU,
+    best validation) on the checkpoint policy, RUN/best on a better validation, RUN/val.csv."""
+
+    def __init__(self, run: Run, renderer, clock: Clock | None = None):
+        opts = run.opts
+        self.run, self.clock, self.renderer = run, clock, renderer
+        self.best = (run.resumed_from or {}).get("best_val")
+        self.every = run.tc.ckpt_every if run.tc.ckpt_every and run.tc.ckpt_every > 0 else None
+        self.t_ckpt = time.perf_counter()
+        self.heldout = self.val_log = None
+        if opts.val_data and run.dist.main:
+            from scflow.validate import HeldOut
+
+            self.heldout = HeldOut(opts.val_data, opts.val_split, run.objects, run.mcfg.crop_size, run.tc,
+                                   n=opts.val_n, min_visib=opts.min_visib)
+            self.val_log = MetricsLog(run.out_dir / "val.csv", run.start, VAL_FIELDS, tensorboard=False)
+
+    def after_step(self, done: int, progress: Progress) -> None:
+        """Validate every val_every steps and at the end of the schedule; checkpoint every ckpt_every steps,
+        every checkpoint_minutes and at the end of this call."""
+        run = self.run
+        if self.heldout is not None and (done % max(run.opts.val_every, 1) == 0 or done == run.tc.steps):
+            self.validate(done)
+        if (self.every and done % self.every == 0) or done == run.end or \
+                time.perf_counter() - self.t_ckpt > 60.0 * run.opts.checkpoint_minutes:
+            self.save(done)
+            progress.last_saved, self.t_ckpt = done, time.perf_counter()
+
+    def validate(self, step: int) -> None:
+        from scflow import checkpoint as ckpt
+        from scflow.validate import is_better
+
+        run, clock = self.run, self.clock
         c0 = cpu_seconds()
-        net = getattr(model, "module", model)
-        res = heldout.evaluate(net, renderer, objects, mcfg, dist.device)
-        val_cpu += cpu_seconds() - c0
-        row = {"step": step, "crops": step * tc.batch_size * dist.world,
-               "elapsed_s": base_elapsed + time.perf_counter() - t_start, "cpu_s": run_cpu(),
-               "val_cpu_s": val_cpu, **res}
-        val_log.write(row)
-        if is_better(res, best):
-            best = {**res, "step": step}
-            ckpt.save_checkpoint(out_dir / "best", model, mcfg, {**meta, "step": step}, None, None,
-                                 {"val": row, "val_data": f"{opts.val_data}/{opts.val_split}"})
+        res = self.heldout.evaluate(getattr(run.model, "module", run.model), self.renderer, run.objects, run.mcfg,
+                                    run.dist.device)
+        clock.val_cpu += cpu_seconds() - c0
+        row = {"step": step, "crops": step * run.tc.batch_size * run.dist.world, "elapsed_s": clock.elapsed(),
+               "cpu_s": clock.train_cpu(), "val_cpu_s": clock.val_cpu, **res}
+        self.val_log.write(row)
+        if is_better(res, self.best):
+            self.best = {**res, "step": step}
+            ckpt.save_checkpoint(run.out_dir / "best", run.model, run.mcfg, {**run.meta, "step": step}, None, None,
+                                 {"val": row, "val_data": f"{run.opts.val_data}/{run.opts.val_split}"})
 
-    def save(step: int, extra_info: dict | None = None) -> None:
-        if not dist.main:
+    def save(self, step: int) -> None:
+        from scflow import checkpoint as ckpt
+
+        run, clock = self.run, self.clock
+        if not run.dist.main:
             return
-        extra = {"grad_scaler": scaler.state_dict() if scaler.is_enabled() else None,
-                 "world_size": dist.world, "elapsed_s": base_elapsed + time.perf_counter() - t_start,
-                 "cpu_s": run_cpu(), "val_cpu_s": val_cpu, "best_val": best, **(extra_info or {})}
-        ckpt.save_checkpoint(stem, model, mcfg, {**meta, "step": step}, optimizer, scheduler, extra)
-        if opts.snapshots:
-            ckpt.save_checkpoint(out_dir / f"step_{step:07d}", model, mcfg, {**meta, "step": step}, None, None, extra)
+        extra = {"grad_scaler": run.scaler.state_dict() if run.scaler.is_enabled() else None,
+                 "world_size": run.dist.world, "elapsed_s": clock.elapsed(), "cpu_s": clock.train_cpu(),
+                 "val_cpu_s": clock.val_cpu, "best_val": self.best}
+        meta = {**run.meta, "step": step}
+        ckpt.save_checkpoint(run.stem, run.model, run.mcfg, meta, run.optimizer, run.scheduler, extra)
+        if run.opts.snapshots:
+            ckpt.save_checkpoint(run.out_dir / f"step_{step:07d}", run.model, run.mcfg, meta, None, None, extra)
 
-    model.train()
-    bar = tqdm(total=tc.steps, initial=start, desc="train", unit="step", disable=not (opts.progress and dist.main))
-    t_start = t_ckpt = t_win = time.perf_counter()
-    win: dict[str, float] = {}
-    n_win, loss_v, completed, updating = 0, float("nan"), start, False
-    ckpt_every = tc.ckpt_every if tc.ckpt_every and tc.ckpt_every > 0 else None
-    last_saved = start if resuming else None
+    def close(self) -> None:
+        if self.val_log is not None:
+            self.val_log.close()
+
+
+# ------------------------------------------------------------------------------------------ the loop
+def train(opts: TrainOptions) -> TrainResult:
+    """Run (or resume) training as described by `opts`; returns where it stopped."""
+    from tqdm import tqdm
+
+    from scflow.data import make_loader, renderer_for
+
+    run = setup_run(opts)
+    tc, dist = run.tc, run.dist
+    # Workers fork when the iterator is created, i.e. here, before the renderer's lazy GL context exists.
+    it = iter(make_loader(run.dataset, tc.batch_size, run.start, run.end, opts.workers, dist.rank, dist.world))
+    renderer = renderer_for(run.objects, run.meshes, opts.renderer,
+                            device=str(dist.device) if opts.renderer != "gl" else "cpu")
+    log = MetricsLog(run.out_dir / "metrics.csv", run.start) if dist.main else None
+    keeper = Keeper(run, renderer)  # builds the held-out crops: not part of the run's time and CPU
+    clock = keeper.clock = Clock(run.resumed_from)
+    progress = Progress(completed=run.start, last_saved=run.start if run.resumed_from is not None else None)
+    bar = tqdm(total=tc.steps, initial=run.start, desc="train", unit="step", disable=not (opts.progress and dist.main))
+    run.model.train()
+    values = {"loss": float("nan")}
     try:
-        for step in range(start, end):
+        for step in range(run.start, run.end):
             torch.manual_seed(step_seed(tc.seed, step, dist.rank))
             batch = next(it)
             if os.environ.get("SCFLOW_LOG_SAMPLES"):  # debugging/tests: which sample indices each rank drew
                 _log_samples(os.environ["SCFLOW_LOG_SAMPLES"], dist.rank, step, batch["k"].tolist())
-            out, _, depth0, b = forward_batch(model, batch, renderer, objects, mcfg, dist.device, autocast_ctx)
-            loss, parts = compute_loss(out, b, depth0, tc, pose_loss=mcfg.pose in ("regressor", "gn"))
-            bad = torch.tensor(0.0 if torch.isfinite(loss) else 1.0, device=dist.device)
-            if dist.world > 1:
-                torch.distributed.all_reduce(bad)
-            if bad.item() > 0:
-                kept = f"{stem}.json (step {last_saved})" if last_saved is not None else "none written yet"
-                comp = ", ".join(f"{k}={v:.4g}" for k, v in parts.items())
-                raise TrainingError(f"step {step}: loss is {float(loss.detach())} ({comp}); training stopped, "
-                                    f"last good checkpoint kept: {kept}")
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-            lr_used = scheduler.get_last_lr()[0]
-            updating = True  # an interrupt from here to the end of the update leaves no consistent state
-            scaler.step(optimizer)
-            scaler.update()
-            scheduler.step()
-            completed, updating = step + 1, False
-            loss_v = float(loss.detach())
-            with torch.no_grad():
-                from scflow.data import points_error
-
-                add = float(points_error(out["poses"][-1], b["T_gt"], b["points"]).mean()) if out["poses"] else math.nan
-                add0 = float(points_error(b["T0"], b["T_gt"], b["points"]).mean())
-            for k, v in {"loss": loss_v, "add_mm": add, "add0_mm": add0, **parts}.items():
-                win[k] = win.get(k, 0.0) + v
-            n_win += 1
+            values = train_step(run, renderer, batch, step, progress)
             done = step + 1
-            now = time.perf_counter()
-            if dist.main:
+            if log is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{loss_v:.3f}", add=f"{add:.1f}mm")
-                if done % max(tc.log_every, 1) == 0 or done == end:
-                    avg = {k: v / n_win for k, v in win.items()}
-                    comps = {k: v for k, v in avg.items() if k not in ("loss", "add_mm", "add0_mm")}
-                    log.write({"step": done, "loss": avg["loss"], "lr": lr_used,
-                               "add_mm": avg["add_mm"], "add0_mm": avg["add0_mm"],
-                               "steps_per_s": n_win / max(now - t_win, 1e-9),
-                               "elapsed_s": base_elapsed + now - t_start, "cpu_s": run_cpu(), **comps})
-                    win, n_win, t_win = {}, 0, now
-            if heldout is not None and (done % max(opts.val_every, 1) == 0 or done == tc.steps):
-                validate(done)
-            if (ckpt_every and done % ckpt_every == 0) or now - t_ckpt > 60.0 * opts.checkpoint_minutes \
-                    or done == end:
-                save(done)
-                last_saved, t_ckpt = done, time.perf_counter()
+                bar.set_postfix(loss=f"{values['loss']:.3f}", add=f"{values['add_mm']:.1f}mm")
+                log.push({k: v for k, v in values.items() if k != "lr"})
+                if done % max(tc.log_every, 1) == 0 or done == run.end:
+                    log.flush(done, lr=values["lr"], elapsed_s=clock.elapsed(), cpu_s=clock.train_cpu())
+            keeper.after_step(done, progress)
     except KeyboardInterrupt as err:
-        if not updating and last_saved != completed:  # keep the progress of the interrupted run
-            save(completed)
-            last_saved = completed
+        if not progress.updating and progress.last_saved != progress.completed:  # keep the interrupted run's progress
+            keeper.save(progress.completed)
+            progress.last_saved = progress.completed
         if dist.main:  # what to do next, printed by the CLI after "interrupted"
-            err.scflow_note = (f"checkpointed at step {last_saved} ({stem}.json): rerun the same command with "
-                               f"--resume" if last_saved is not None else "no checkpoint written yet")
+            err.scflow_note = (f"checkpointed at step {progress.last_saved} ({run.stem}.json): rerun the same "
+                               f"command with --resume" if progress.last_saved is not None else
+                               "no checkpoint written yet")
         raise
     finally:
         bar.close()
         if log is not None:
             log.close()
-        if val_log is not None:
-            val_log.close()
+        keeper.close()
         del it
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
-    return TrainResult(end, loss_v, Path(f"{stem}.json"), out_dir / "metrics.csv", objects.obj_ids,
-                       time.perf_counter() - t_start)
+    return TrainResult(run.end, values["loss"], Path(f"{run.stem}.json"), run.out_dir / "metrics.csv",
+                       run.objects.obj_ids, time.perf_counter() - clock.t0)
 
 
 def _log_samples(folder: str, rank: int, step: int, ks: list[int]) -> None:

@@ -55,8 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "differentiable Gauss-Newton layer on the flow (ours, model/gauss_newton.py)")
     p.add_argument("--novel-objects", action="store_true",
                    help="mark the class-agnostic checkpoint for objects it was not trained on (refine accepts any id)")
-    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (CPU with AMX, or GPU)")
-    p.add_argument("--no-amp", action="store_true", help="no fp16 autocast on CUDA")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "fp16"),
+                   help="network autocast: auto (default: fp16 with a gradient scaler on CUDA, fp32 on CPU), "
+                        "fp32, bf16 (CPUs with AMX/AVX512-BF16, or CUDA), fp16 (CUDA); pose geometry stays fp32")
     p.add_argument("--renderer", default="auto", choices=["auto", "gl", "torch"], help="reference renderer")
     p.add_argument("--min-visib", type=float, default=0.2, metavar="F", help="minimum visib_fract of a GT instance")
     p.add_argument("--log-every", type=int, default=None, metavar="N", help="metrics.csv row every N steps")
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
                         batch_size=args.batch_size, resume=args.resume, seed=args.seed,
                         checkpoint_every=args.checkpoint_every, checkpoint_minutes=args.checkpoint_minutes,
                         snapshots=args.snapshots, workers=args.workers, cache_mb=args.cache_mb, split=args.split, device=args.device,
-                        bf16=args.bf16, amp=not args.no_amp, objects=args.objects, renderer=args.renderer,
+                        precision=args.precision, objects=args.objects, renderer=args.renderer,
                         min_visib=args.min_visib, log_every=args.log_every, progress=not args.no_progress,
                         overrides={**_parse_sets(args.set), **({} if args.lr is None else {"lr": args.lr})},
                         init_from=args.init_from,
