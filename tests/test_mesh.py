@@ -212,3 +212,140 @@ def test_diameter_exact_against_pdist():
     tm = trimesh.creation.icosphere(subdivisions=4, radius=50.0)  # every vertex on the hull
     m = Mesh(np.asarray(tm.vertices, np.float32), np.asarray(tm.faces))
     assert m.diameter == pytest.approx(pdist(m.vertices.astype(np.float64)).max(), abs=1e-9)
+
+
+def _binary_ply(path, verts, faces, endian="<", vfields=(), pre_element=False):
+    """A binary PLY (float x y z [+ vfields (name, numpy type, values)], uchar/int faces), either endianness;
+    `pre_element`: an element with a list before the vertices (readers must skip it)."""
+    order = "binary_little_endian" if endian == "<" else "binary_big_endian"
+    fields = [("x", endian + "f4"), ("y", endian + "f4"), ("z", endian + "f4")]
+    fields += [(n, endian + t) for n, t, _ in vfields]
+    rows = np.zeros(len(verts), np.dtype(fields))
+    for i, k in enumerate("xyz"):
+        rows[k] = np.asarray(verts)[:, i]
+    for n, _, vals in vfields:
+        rows[n] = vals
+    frows = np.zeros(len(faces), np.dtype([("n", "u1"), ("i", endian + "i4", (3,))]))
+    frows["n"], frows["i"] = 3, faces
+    ptype = {"f4": "float", "f8": "double", "u1": "uchar", "i4": "int"}
+    head = ["ply", f"format {order} 1.0"]
+    pre = b""
+    if pre_element:
+        head += ["element info 2", "property list uchar short codes", "property double w"]
+        row = np.array([2], "u1").tobytes() + np.array([5, -6], endian + "i2").tobytes()
+        pre = (row + np.array([1.5], endian + "f8").tobytes()) * 2
+    head += [f"element vertex {len(verts)}"] + [f"property {ptype[t[1:]]} {n}" for n, t in fields]
+    head += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    path.write_bytes(("\n".join(head) + "\n").encode() + pre + rows.tobytes() + frows.tobytes())
+
+
+def _sphere(n_sub=2):
+    tm = trimesh.creation.icosphere(subdivisions=n_sub, radius=40.0)
+    rng = np.random.default_rng(0)
+    v = (np.asarray(tm.vertices) + rng.normal(0, 0.3, (len(tm.vertices), 3))).astype(np.float32)
+    return v, np.asarray(tm.faces, np.int64)
+
+
+@pytest.mark.parametrize("kind", ["binary_little_endian", "binary_big_endian", "ascii_float", "ascii_double",
+                                  "binary_element_before_vertices"])
+def test_vertex_only_reader_equals_the_mesh_reader(tmp_path, kind):
+    """load_ply_vertices (the evaluation's reader) and the full PLY reader behind load_mesh return the same
+    float64 vertices: the same header and element parsers, minus the faces."""
+    from scflow.mesh import _read_ply, load_ply_vertices
+
+    v, f = _sphere()
+    rng = np.random.default_rng(1)
+    p = tmp_path / "m.ply"
+    if kind.startswith("binary"):
+        cols = [("red", "u1", rng.integers(0, 256, len(v))), ("nx", "f8", rng.normal(size=len(v)))]
+        _binary_ply(p, v, f, ">" if "big" in kind else "<", cols, pre_element="before" in kind)
+    elif kind == "ascii_float":  # values a float32 holds exactly: the declared type rounds nothing away
+        v = np.round(v * 64) / 64
+        _ascii_ply(p, v.tolist(), f.tolist(), vprops="property uchar red", vextra=[[7]] * len(v))
+    else:  # 'property double' and 17 significant digits: float64 values no float32 holds
+        v = v.astype(np.float64) + rng.uniform(-1e-3, 1e-3, v.shape)
+        _ascii_ply(p, [[repr(float(x)) for x in r] for r in v], f.tolist())
+        p.write_text(p.read_text().replace("property float", "property double"))
+    got = load_ply_vertices(p)
+    full = _read_ply(p, str(p))
+    assert got.dtype == np.float64 and got.shape == (len(v), 3)
+    np.testing.assert_array_equal(got, full.vertices)
+    np.testing.assert_array_equal(got, np.asarray(v, np.float64))
+    np.testing.assert_array_equal(full.faces, f)
+
+
+def test_vertex_only_reader_keeps_ascii_numbers_as_written(tmp_path):
+    """ASCII numbers stay the float64 the text names (the BOP toolkit's `float(token)`), where the mesh reader
+    rounds them to the declared float32, as rendering uses them."""
+    from scflow.mesh import _read_ply, load_ply_vertices
+
+    p = tmp_path / "m.ply"
+    _ascii_ply(p, [[0.1, -2.7, 1e-7], [3e1, 123.456, 0.3]], [[0, 1, 0]])
+    got = load_ply_vertices(p)
+    assert got.tolist() == [[0.1, -2.7, 1e-7], [30.0, 123.456, 0.3]]
+    np.testing.assert_array_equal(_read_ply(p, str(p)).vertices, got.astype(np.float32))
+
+
+@pytest.mark.parametrize("fmt", ["binary", "ascii"])
+def test_vertex_only_reader_never_parses_the_faces(tmp_path, fmt, monkeypatch):
+    """A 10k-vertex / 20k-face file: only the vertex element goes through the element parsers, and a face
+    element that is garbage (cut short, or not numbers) does not matter, where load_mesh refuses it."""
+    import scflow.mesh as mesh_mod
+
+    v, f = _sphere(n_sub=5)  # 10,242 vertices, 20,480 faces
+    p = tmp_path / "big.ply"
+    if fmt == "binary":
+        _binary_ply(p, v, f)
+        p.write_bytes(p.read_bytes()[: -13 * len(f) + 100])  # faces cut short
+    else:
+        _ascii_ply(p, v.tolist(), f.tolist())
+        txt = p.read_text().splitlines()
+        p.write_text("\n".join(txt[: -len(f)] + ["3 zero one two"] * len(f)) + "\n")
+    with pytest.raises(MeshError, match="big.ply"):
+        load_mesh(p)
+    seen = []
+    real_bin, real_ascii = mesh_mod._ply_binary_element, mesh_mod._ply_ascii_element
+
+    def spy_bin(buf, pos, count, props, endian, where, name):
+        seen.append(name)
+        return real_bin(buf, pos, count, props, endian, where, name)
+
+    def spy_ascii(lines, start, count, props, where, name, **kw):
+        seen.append(name)
+        assert len(lines) == len(v)  # the face lines were not even split off the text
+        return real_ascii(lines, start, count, props, where, name, **kw)
+
+    monkeypatch.setattr(mesh_mod, "_ply_binary_element", spy_bin)
+    monkeypatch.setattr(mesh_mod, "_ply_ascii_element", spy_ascii)
+    got = mesh_mod.load_ply_vertices(p)
+    assert seen == ["vertex"]
+    np.testing.assert_array_equal(got, v.astype(np.float64))
+
+
+def test_vertex_only_reader_errors_name_the_file(tmp_path):
+    from scflow.errors import BopFormatError
+    from scflow.eval.api import read_ply_vertices
+    from scflow.mesh import load_ply_vertices
+
+    v, f = _sphere(n_sub=1)
+    cases = {}
+    (tmp_path / "junk.ply").write_bytes(b"\x00\x01garbage")
+    cases["junk.ply"] = "not a PLY"
+    _binary_ply(tmp_path / "short.ply", v, f)
+    data = (tmp_path / "short.ply").read_bytes()
+    (tmp_path / "short.ply").write_bytes(data[: len(data) - 13 * len(f) - 5])
+    cases["short.ply"] = "truncated"
+    _ascii_ply(tmp_path / "nan.ply", [[0, 0, "nan"], [1, 2, 3]], [[0, 1, 0]])
+    cases["nan.ply"] = "1 vertices are NaN"
+    _ascii_ply(tmp_path / "bad.ply", [[0, 0, "x1"], [1, 2, 3]], [[0, 1, 0]])
+    cases["bad.ply"] = "bad number in PLY element 'vertex'"
+    (tmp_path / "noxyz.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float u\nend_header\n1\n")
+    cases["noxyz.ply"] = "no vertex element with x, y, z"
+    cases["missing.ply"] = "not found"
+    for name, msg in cases.items():
+        with pytest.raises(MeshError, match=msg) as e:
+            load_ply_vertices(tmp_path / name)
+        assert str(tmp_path / name) in str(e.value)
+        with pytest.raises(BopFormatError, match=msg) as e:
+            read_ply_vertices(tmp_path / name)
+        assert str(e.value).startswith(str(tmp_path / name) + ": ")

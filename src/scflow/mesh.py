@@ -1,6 +1,8 @@
-"""Meshes in millimetres: one `Mesh` type for every file format (loading is in `load_mesh`)."""
+"""Meshes in millimetres: one `Mesh` type for every file format (loading is in `load_mesh`; `load_ply_vertices`
+reads only a PLY's vertices, in float64 as stored, for the evaluation)."""
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -157,8 +159,8 @@ def _ply_binary_element(buf, pos, count, props, endian, where, name):
     dt = np.dtype(fields)
     need = dt.itemsize * count
     if pos + need > len(buf):
-        raise MeshError(where, f"truncated PLY or non-triangle faces in element '{name}' "
-                        f"({len(buf) - pos} bytes left, {need} needed)")
+        why = "truncated PLY or non-triangle faces" if any(c is not None for _, _, c in props) else "truncated PLY"
+        raise MeshError(where, f"{why} in element '{name}' ({len(buf) - pos} bytes left, {need} needed)")
     rows = np.frombuffer(buf, dt, count, pos)
     for pname, _, ctype in props:
         if ctype is not None and count and np.any(rows[pname + "#n"] != rows[pname + "#n"][0]):
@@ -167,7 +169,10 @@ def _ply_binary_element(buf, pos, count, props, endian, where, name):
     return {k: rows[k] for k in rows.dtype.names}, pos + need
 
 
-def _ply_ascii_element(lines, start, count, props, where, name):
+def _ply_ascii_element(lines, start, count, props, where, name, cast: bool = True):
+    """Parse `count` rows of one ASCII element from lines[start:]; -> ({property: array}, next line).
+    Numbers are parsed to float64 and cast to each property's declared type, unless `cast` is False
+    (load_ply_vertices: the float64 values as written, as the BOP toolkit reads them)."""
     rows = lines[start : start + count]
     if len(rows) < count:
         raise MeshError(where, f"truncated PLY: element '{name}' has {len(rows)} of {count} rows")
@@ -178,7 +183,7 @@ def _ply_ascii_element(lines, start, count, props, where, name):
         if all(c is None for _, _, c in props):
             arr = np.array([r.split() for r in rows], dtype=np.float64).reshape(count, len(props))
             for i, (pname, ptype, _) in enumerate(props):
-                out[pname] = arr[:, i].astype(ptype)
+                out[pname] = arr[:, i].astype(ptype) if cast else arr[:, i]
             return out, start + count
         toks = [r.split() for r in rows]
         lens = {len(t) for t in toks}
@@ -190,12 +195,12 @@ def _ply_ascii_element(lines, start, count, props, where, name):
     col = 0
     for pname, ptype, ctype in props:
         if ctype is None:
-            out[pname] = arr[:, col].astype(ptype)
+            out[pname] = arr[:, col].astype(ptype) if cast else arr[:, col]
             col += 1
         else:
             n = int(arr[0, col]) if count else 0
             out[pname + "#n"] = arr[:, col].astype(np.int64)
-            out[pname] = arr[:, col + 1 : col + 1 + n].astype(ptype)
+            out[pname] = arr[:, col + 1 : col + 1 + n].astype(ptype if cast else np.float64)
             col += 1 + n
     return out, start + count
 
@@ -263,6 +268,54 @@ def _read_ply(path: Path, where: str) -> Mesh:
     if tex_name is not None and uv is not None:
         texture = _read_texture(_texture_path(path, tex_name.strip(), where), where)
     return Mesh(verts, faces, normals, colors, uv, texture, name=path.stem)
+
+
+def load_ply_vertices(path: str | os.PathLike, where: str | None = None) -> np.ndarray:
+    """(N,3) float64 positions of a PLY's vertex element, parsed by the same header and element readers as
+    `load_mesh` but without parsing any element after the vertices (faces, ...): what the evaluation needs.
+
+    The values are those the BOP toolkit's `inout.load_ply` returns, to the last bit: ASCII numbers parsed
+    straight to float64 (load_mesh rounds them to the declared type, float32 for `property float`), binary
+    values widened from their stored type. Vertex order is kept; nothing is scaled, centred or validated
+    beyond the file being a well-formed PLY with finite x, y, z. Raises MeshError naming `path`."""
+    path = Path(path)
+    where = where or str(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise MeshError(where, "mesh file not found") from None
+    except OSError as err:
+        raise MeshError(where, f"cannot read mesh: {err}") from None
+    fmt, elements, _, pos = _ply_header(data, where)
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise MeshError(where, "PLY has no vertex element with x, y, z")
+    upto = elements[: names.index("vertex") + 1]  # the vertex element and any element before it
+    if fmt == "ascii":
+        lines, need = [], sum(count for _, count, _ in upto)
+        body = io.BytesIO(data)  # shares `data`; read line by line up to the last vertex row only
+        body.seek(pos)
+        for raw in body:
+            if len(lines) == need:
+                break
+            if raw.strip():  # one row per non-empty line, as in _read_ply
+                lines.append(raw.decode("latin-1"))
+        li = 0
+        for name, count, props in upto:
+            vtx, li = _ply_ascii_element(lines, li, count, props, where, name, cast=False)
+    else:
+        endian = "<" if fmt == "binary_little_endian" else ">"
+        for name, count, props in upto:
+            vtx, pos = _ply_binary_element(data, pos, count, props, endian, where, name)
+    if not {"x", "y", "z"} <= set(vtx):
+        raise MeshError(where, "PLY has no vertex element with x, y, z")
+    verts = np.stack([np.asarray(vtx[k], dtype=np.float64) for k in "xyz"], 1)
+    if len(verts) == 0:
+        raise MeshError(where, "PLY has no vertices")
+    bad = ~np.isfinite(verts).all(axis=1)
+    if bad.any():
+        raise MeshError(where, f"{int(bad.sum())} vertices are NaN or infinite")
+    return verts
 
 
 def _texture_path(mesh_path: Path, name: str, where: str) -> Path:

@@ -19,66 +19,21 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from scflow.errors import BopFormatError, InputError
+from scflow.errors import BopFormatError, InputError, MeshError
 from scflow.eval import bop19, metrics as M
 from scflow.eval.report import ErrorRow, build_report, format_table, write_errors_csv, write_plots, write_report_json
 
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
-
-
 def read_ply_vertices(path: str | os.PathLike) -> np.ndarray:
-    """(N,3) float64 vertex positions of a PLY, parsed as the toolkit's `inout.load_ply` does (ASCII
-    numbers straight to float64, binary floats widened), so point errors match it to the last bit.
-    Falls back to scflow.mesh.load_mesh when the vertex element is not the first one."""
-    path = Path(path)
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise BopFormatError(str(path), "not a PLY file")
-        fmt, elements = None, []
-        while True:
-            line = f.readline()
-            if not line:
-                raise BopFormatError(str(path), "PLY header has no end_header")
-            tok = line.decode("ascii", "replace").split()
-            if not tok:
-                continue
-            if tok[0] == "end_header":
-                break
-            if tok[0] == "format":
-                fmt = tok[1]
-            elif tok[0] == "element":
-                elements.append((tok[1], int(tok[2]), []))
-            elif tok[0] == "property" and elements:
-                elements[-1][2].append(tok[1:])
-        if not elements or elements[0][0] != "vertex" or any(p[0] == "list" for p in elements[0][2]):
-            from scflow.mesh import load_mesh
+    """(N,3) float64 vertex positions of a PLY exactly as the toolkit's `inout.load_ply` reads them (ASCII
+    numbers straight to float64, binary values widened), so point errors match it to the last bit: the
+    mesh module's reader (`scflow.mesh.load_ply_vertices`, which parses no faces), with its errors raised as
+    BopFormatError naming the file."""
+    from scflow.mesh import load_ply_vertices
 
-            return np.asarray(load_mesh(path).vertices, np.float64)
-        _, n, props = elements[0]
-        names = [p[-1] for p in props]
-        try:
-            ix = [names.index(a) for a in ("x", "y", "z")]
-        except ValueError:
-            raise BopFormatError(str(path), "PLY vertices lack x, y, z") from None
-        if fmt == "ascii":
-            rows = [f.readline().split() for _ in range(n)]
-            try:
-                arr = np.array([[float(r[i]) for i in ix] for r in rows], dtype=np.float64)
-            except (ValueError, IndexError):
-                raise BopFormatError(str(path), "malformed ASCII vertex line") from None
-        else:
-            end = "<" if fmt == "binary_little_endian" else ">"
-            dt = np.dtype([(f"p{i}", end + _PLY_TYPES[p[0]]) for i, p in enumerate(props)])
-            buf = f.read(dt.itemsize * n)
-            if len(buf) < dt.itemsize * n:
-                raise BopFormatError(str(path), "PLY vertex data truncated")
-            rec = np.frombuffer(buf, dtype=dt, count=n)
-            arr = np.stack([rec[f"p{i}"].astype(np.float64) for i in ix], axis=1)
-    if arr.shape[0] == 0 or not np.all(np.isfinite(arr)):
-        raise BopFormatError(str(path), "PLY has no vertices or non-finite ones")
-    return arr
+    try:
+        return load_ply_vertices(path)
+    except MeshError as err:
+        raise BopFormatError(err.where, err.problem) from None
 
 
 @dataclass
