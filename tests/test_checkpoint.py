@@ -7,8 +7,8 @@ import json
 import pytest
 import torch
 
-from scflow.checkpoint import (CheckpointMeta, load_checkpoint, load_model_for_inference, load_training_state, optimizer_path,
-                               save_checkpoint, sha256_file, weights_path)
+from scflow.checkpoint import (CheckpointMeta, load_checkpoint, load_model_for_inference, load_training_state,
+                               save_checkpoint, sha256_file)
 from scflow.config import get_preset
 from scflow.errors import CheckpointError
 from scflow.model.scflow import SCFlow
@@ -35,13 +35,13 @@ def _trained_optimizer(model):
     return opt, sched
 
 
-def test_round_trip_weights_meta_and_optimizer(tmp_path):
+def test_round_trip_weights_meta_and_optimizer(tmp_path, weights_file):
     model, mcfg, tc = _tiny()
     opt, sched = _trained_optimizer(model)
     jpath = save_checkpoint(tmp_path / "last", model, mcfg, {**META, "train_config": tc}, opt, sched,
                             extra={"note": "x"})
     doc = json.loads(jpath.read_text())
-    assert doc["sha256"] == sha256_file(weights_path(tmp_path / "last"))
+    assert doc["sha256"] == sha256_file(weights_file(tmp_path / "last"))
     assert doc["weights_file"] == "last-0000012.safetensors"  # training checkpoints name step files
     assert doc["train_config"]["batch_size"] == tc.batch_size
 
@@ -156,7 +156,7 @@ def _header(path):
     return raw[8:8 + n].decode(), n
 
 
-def test_identical_saves_give_identical_bytes(tmp_path):
+def test_identical_saves_give_identical_bytes(tmp_path, weights_file):
     from safetensors import safe_open
 
     model, mcfg, _ = _tiny()
@@ -167,14 +167,14 @@ def test_identical_saves_give_identical_bytes(tmp_path):
         doc = json.loads((tmp_path / f"c{i}.json").read_text())
         names = (doc.pop("weights_file"), doc.pop("optimizer_file"))
         assert names == (f"c{i}-0000012.safetensors", f"c{i}-0000012.optim.safetensors")
-        shas.add((sha256_file(weights_path(tmp_path / f"c{i}")), sha256_file(optimizer_path(tmp_path / f"c{i}")),
+        shas.add((sha256_file(weights_file(tmp_path / f"c{i}")), sha256_file(weights_file(tmp_path / f"c{i}", "optimizer_file")),
                   json.dumps(doc)))
     assert len(shas) == 1
-    text, n = _header(weights_path(tmp_path / "c0"))
+    text, n = _header(weights_file(tmp_path / "c0"))
     meta = json.loads(text)["__metadata__"]
     assert list(meta) == sorted(meta) == ["arch", "format"] and text.startswith('{"__metadata__"')
     assert (8 + n) % 8 == 0
-    with safe_open(str(weights_path(tmp_path / "c0")), "pt") as f:
+    with safe_open(str(weights_file(tmp_path / "c0")), "pt") as f:
         assert f.metadata() == {"arch": "scflow", "format": "scflow-checkpoint"}
     m2, _, _ = load_checkpoint(tmp_path / "c0", "cpu")
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), m2.state_dict().values()))

@@ -63,10 +63,8 @@ def _train_args(data, out):
             "--log-every", 1, "--checkpoint-every", 1]
 
 
-def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_data, tmp_path):
+def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_data, tmp_path, weights_file):
     from safetensors.torch import load_file
-
-    from scflow.checkpoint import weights_path
 
     logs = tmp_path / "samples"
     p = torchrun(*_train_args(train_data, tmp_path / "a"), env=_env(SCFLOW_LOG_SAMPLES=str(logs)))
@@ -93,7 +91,7 @@ def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_d
     assert json.loads((tmp_path / "b" / "last.json").read_text())["step"] == 2
     p = torchrun(*_train_args(train_data, tmp_path / "b"), "--resume")
     assert p.stdout.count("trained to step 4") == 1
-    wa, wb = load_file(weights_path(run / "last")), load_file(weights_path(tmp_path / "b" / "last"))
+    wa, wb = load_file(weights_file(run / "last")), load_file(weights_file(tmp_path / "b" / "last"))
     diff = max(float((wa[k].double() - wb[k].double()).abs().max()) for k in wa)
     assert diff <= 1e-6
     assert [int(r["step"]) for r in csv.DictReader(open(tmp_path / "b" / "metrics.csv"))] == [1, 2, 3, 4]
@@ -107,7 +105,7 @@ def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_d
                            seed=1, renderer="torch", progress=False))
     finally:
         torch.set_num_threads(n)
-    wc = load_file(weights_path(tmp_path / "c" / "last"))
+    wc = load_file(weights_file(tmp_path / "c" / "last"))
     assert max(float((wa[k].double() - wc[k].double()).abs().max()) for k in wa) > 1e-5
 
 

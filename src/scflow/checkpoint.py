@@ -167,17 +167,6 @@ def save_checkpoint(path_stem: str | os.PathLike, model: torch.nn.Module, model_
     return json_path
 
 
-def weights_path(path: str | os.PathLike) -> Path:
-    """The weights file of a checkpoint (stem, .json, run folder): what its JSON names."""
-    stem, doc = read_checkpoint_json(path)
-    return _tensor_file(stem, doc, "weights_file", stem.name + ".safetensors")
-
-
-def optimizer_path(path: str | os.PathLike) -> Path:
-    stem, doc = read_checkpoint_json(path)
-    return _tensor_file(stem, doc, "optimizer_file", stem.name + ".optim.safetensors")
-
-
 def _tensor_file(stem: Path, doc: dict, key: str, default: str) -> Path:
     """The tensor file a checkpoint JSON names, confined to the JSON's folder (a JSON from an untrusted
     folder cannot point the loader anywhere else)."""

@@ -16,7 +16,7 @@ import sys
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -564,9 +564,3 @@ def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, s
     return SynthSummary(out_dir, split, n_images, n_written, n_skipped, secs,
                         n_scenes=(n_images + IMAGES_PER_SCENE - 1) // IMAGES_PER_SCENE,
                         images_per_s=n_written / secs if secs > 0 and n_written else 0.0)
-
-
-def summary_dict(s: SynthSummary) -> dict:
-    d = asdict(s)
-    d["out_dir"] = str(s.out_dir)
-    return d
