@@ -76,13 +76,16 @@ def is_synthetic(root: str | Path, split_name: str) -> bool:
 
 
 def open_sources(roots: Sequence[str | Path], split_name: str = "train",
-                 synthetic: bool | None = None) -> tuple[list, list[Source]]:
-    """BOP dataset roots -> (BopDataset list, Source list); the split must exist in every root."""
+                 synthetic: bool | None = None, pixel_convention: str | None = None) -> tuple[list, list[Source]]:
+    """BOP dataset roots -> (BopDataset list, Source list); the split must exist in every root.
+
+    pixel_convention: "opencv" or "corner" for every root, None: each root's own setting (its scflow.json,
+    else "opencv"; see BopDataset and docs/bop.md, "Pixel convention")."""
     from scflow.bop.dataset import BopDataset
 
     datasets, sources = [], []
     for root in roots:
-        ds = BopDataset(root)
+        ds = BopDataset(root, pixel_convention=pixel_convention)
         split = ds.split(split_name)
         syn = is_synthetic(root, split_name) if synthetic is None else synthetic
         datasets.append(ds)

@@ -1,4 +1,5 @@
-"""The training loop (`scflow train`): AdamW + OneCycle, AMP, checkpoints, exact resume, DDP via torchrun.
+"""The training loop (`scflow train`): AdamW + OneCycle, precision (runtime.py), checkpoints, exact resume, DDP via
+torchrun.
 
 Determinism: sample k of the run is a pure function of (seed, k) (scflow.data), and the global torch RNG is
 reseeded from (seed, step, rank) before every step, so a run resumed from a checkpoint at step s replays
@@ -19,7 +20,6 @@ from pathlib import Path
 
 import torch
 
-# TrainingError lives in errors; still importable from here
 from scflow.errors import InputError, TrainingError
 from scflow.init_from import init_weights_from
 from scflow.metrics_log import VAL_FIELDS, MetricsLog
@@ -53,9 +53,9 @@ class TrainOptions:
     stop_after: int | None = None         # leave after this many steps of the schedule (tests, time slots)
     overrides: dict = field(default_factory=dict)  # TrainConfig field overrides
     model_overrides: dict = field(default_factory=dict)  # ModelConfig field overrides (lookup, pose, ...)
-    init_from: str | None = None          # start from these weights (fine-tuning); a new schedule and optimiser.
-    # The checkpoint may be another ablation variant of the same architecture (lookup / pose / iterations
-    # may differ): a pose head missing on either side is skipped, as the authors start from RAFT weights.
+    init_from: str | None = None          # start from these weights (fine-tuning); a new schedule and optimiser;
+                                          # what may differ (variant, crop size): init_from.py
+    pixel_convention: str | None = None   # opencv | corner for every --data root; None: each root's scflow.json
     novel_objects: bool = False           # mark the (class-agnostic) checkpoint for objects it never saw
     val_data: str | None = None           # BOP dataset of the held-out validation crops (None: no validation)
     val_split: str = "val"
@@ -229,7 +229,7 @@ def setup_run(opts: TrainOptions) -> Run:
     precision = check_precision(opts.precision, dist.device, allow_auto=True)
     tc = dataclasses.replace(tc, amp={"fp32": "none"}.get(precision, precision))
 
-    datasets, sources = open_sources(opts.data, opts.split)
+    datasets, sources = open_sources(opts.data, opts.split, pixel_convention=opts.pixel_convention)
     objects, meshes = build_objects(datasets, objects_ids, n_points=tc.n_points)
     mcfg = dataclasses.replace(mcfg, object_ids=tuple(objects.obj_ids))
     index = build_index(sources, objects.obj_ids, opts.min_visib)

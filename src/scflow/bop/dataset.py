@@ -17,13 +17,42 @@ from scflow.bop.models import ModelInfo, load_models_info
 from scflow.bop.jsonio import load_json
 from scflow.bop.scene import (Target, load_scene_camera, load_scene_gt, load_scene_gt_info, load_test_targets,
                               validate_camera)
-from scflow.errors import BopFormatError
+from scflow.errors import BopFormatError, InputError
 
+PIXEL_CONVENTIONS = ("opencv", "corner")
+SETTINGS_FILE = "scflow.json"  # optional, in the dataset root: {"pixel_convention": ...}
 _SCENE_RE = re.compile(r"^\d{6}$")
 _SPLIT_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 RGB_DIRS = ("rgb", "gray")
 RGB_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 DEPTH_EXTS = (".png", ".tif", ".tiff")
+
+
+def opencv_intrinsics(K: np.ndarray, convention: str = "opencv") -> np.ndarray:
+    """K of an image in pixel `convention` -> the K of the same camera in OpenCV's convention (integer
+    coordinates are pixel centres), the one every scflow stage uses (docs/bop.md, "Pixel convention").
+
+    "opencv": K unchanged (a copy). "corner" (origin at the top-left pixel's corner: the BOP toolkit's
+    renderer, BlenderProc's PBR images): the principal point (cx, cy) is the OpenCV point
+    (cx - 0.5, cy - 0.5), so a point on the optical axis lands there."""
+    if convention not in PIXEL_CONVENTIONS:
+        raise InputError("pixel_convention", f"must be one of {', '.join(PIXEL_CONVENTIONS)}, got {convention!r}")
+    K = np.array(K, dtype=np.float64).reshape(3, 3)
+    if convention == "corner":
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+    return K
+
+
+def _convention_spec(value, where: str, error=InputError):
+    """A pixel_convention setting: one convention for every split, or {split name: convention} (splits
+    not named: "opencv")."""
+    if isinstance(value, str) and value in PIXEL_CONVENTIONS:
+        return value
+    if isinstance(value, dict) and all(isinstance(k, str) and v in PIXEL_CONVENTIONS for k, v in value.items()):
+        return dict(value)
+    raise error(where, f"pixel_convention must be one of {', '.join(map(repr, PIXEL_CONVENTIONS))} or a "
+                       f"{{split name: convention}} mapping, got {value!r}")
 
 
 @dataclass
@@ -51,15 +80,45 @@ def _check_id(value, what: str) -> int:
 
 
 class BopDataset:
-    """A BOP dataset root (`models/`, split folders, `test_targets_bop19.json`)."""
+    """A BOP dataset root (`models/`, split folders, `test_targets_bop19.json`).
 
-    def __init__(self, root: str | os.PathLike, models_subdir: str = "models"):
+    pixel_convention: the convention of the images' K (docs/bop.md, "Pixel convention"): "opencv" or
+    "corner" for every split, or {split name: convention} (splits not named: "opencv"). None reads it from
+    the optional `scflow.json` in the root (`{"pixel_convention": ...}`, same values), else "opencv".
+    `BopSplit.camera` returns K converted to OpenCV's convention, so every later stage uses that one."""
+
+    def __init__(self, root: str | os.PathLike, models_subdir: str = "models",
+                 pixel_convention: str | dict[str, str] | None = None):
         self.root = Path(os.path.abspath(root))
         if not self.root.is_dir():
             raise BopFormatError(str(self.root), "dataset folder not found")
         if not _SPLIT_RE.match(models_subdir):
             raise BopFormatError(models_subdir, "models folder name must be a plain folder name")
         self.models_dir = _inside(self.root, self.root / models_subdir)
+        if pixel_convention is None:
+            self._pixel_convention = self._settings().get("pixel_convention", "opencv")
+        else:
+            self._pixel_convention = _convention_spec(pixel_convention, "pixel_convention")
+
+    def _settings(self) -> dict:
+        """The optional ROOT/scflow.json, checked: a JSON object whose only key is "pixel_convention"."""
+        p = self.root / SETTINGS_FILE
+        if not p.is_file():
+            return {}
+        data = load_json(p, keys_to_int=False)
+        if not isinstance(data, dict):
+            raise BopFormatError(str(p), "must hold a JSON object such as {\"pixel_convention\": \"corner\"}")
+        unknown = sorted(set(data) - {"pixel_convention"})
+        if unknown:
+            raise BopFormatError(str(p), f"unknown key(s) {', '.join(map(repr, unknown))} (known: 'pixel_convention')")
+        if "pixel_convention" in data:
+            data["pixel_convention"] = _convention_spec(data["pixel_convention"], str(p), BopFormatError)
+        return data
+
+    def pixel_convention(self, split: str) -> str:
+        """The pixel convention of split `split`'s images: "opencv" or "corner"."""
+        spec = self._pixel_convention
+        return spec if isinstance(spec, str) else spec.get(split, "opencv")
 
     @cached_property
     def models_info(self) -> dict[int, ModelInfo]:
@@ -106,6 +165,7 @@ class BopSplit:
 
     def __init__(self, dataset: BopDataset, name: str, path: Path):
         self.dataset, self.name, self.path = dataset, name, path
+        self.pixel_convention = dataset.pixel_convention(name)
         self._json: dict[tuple[int, str], dict] = {}
 
     def __repr__(self) -> str:
@@ -154,10 +214,14 @@ class BopSplit:
 
     def camera(self, scene_id: int, im_id: int) -> tuple[np.ndarray, float | None]:
         """(K (3,3) float64, depth_scale) of one image; depth_scale is None when scene_camera.json has
-        none (RGB-only data: `depth()` then raises instead of guessing a scale)."""
+        none (RGB-only data: `depth()` then raises instead of guessing a scale).
+
+        K is in OpenCV's pixel convention: the stored `cam_K` for an "opencv" split, and for a "corner"
+        split with (cx, cy) moved by -0.5 px (`opencv_intrinsics`; docs/bop.md, "Pixel convention").
+        `scene_camera()` gives the stored values."""
         cam = self._entry(self.scene_camera(scene_id), scene_id, im_id, "scene_camera.json")
         scale = cam.get("depth_scale")
-        return cam["cam_K"].copy(), None if scale is None else float(scale)
+        return opencv_intrinsics(cam["cam_K"], self.pixel_convention), None if scale is None else float(scale)
 
     def _check_size(self, scene_id: int, im_id: int, img: np.ndarray, path: Path) -> None:
         """The image must have camera.json's size (when given) and fit its K (principal point inside)."""

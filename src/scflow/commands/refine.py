@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from scflow.commands import add_threads_argument
+
 from scflow.commands import refine_image
 
 HELP = ("refine initial poses (BOP19 CSV from any method) on a BOP split; writes a BOP19 CSV (or: one image, "
@@ -74,6 +76,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--merge", nargs="+", default=None, metavar="SHARD.csv",
                    help="do not refine: merge these shard CSVs into --out (checked against --init if given)")
     refine_image.add_arguments(p)  # --image --camera --mesh --viz: one image, no BOP folder
+    p.add_argument("--pixel-convention", choices=("opencv", "corner"), default=None,
+                   help="pixel convention of the dataset's K (default: its scflow.json, else opencv; docs/bop.md)")
+    add_threads_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
     from scflow.io_utils import check_output_file
     from scflow.refine import Refiner, refine_estimates
     from scflow import shard as sh
+    from scflow.runtime import apply_threads_argument
 
+    threads = apply_threads_argument(args)
     if refine_image.wanted(args):
         return refine_image.run(args)
     # SIGTERM is scflow.cli's: it raises runtime.Terminated, so the atomic writers remove their temp files.
@@ -113,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     rows = sh.shard_rows(estimates, spec)
     out_path = sh.shard_path(args.out, spec) if spec is not None and spec.launched else Path(args.out)
     check_output_file(out_path)  # before the work: a directory or unwritable path must not cost a whole run
-    dataset = BopDataset(root)
+    dataset = BopDataset(root, pixel_convention=args.pixel_convention)
     split = dataset.split(args.split or "test")
     models = Path(args.models) if args.models else Path(dataset.models_dir)
     if not models.is_dir():
@@ -138,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"refined {summary['refined']} of {summary['instances']} instances in {summary['images']} images "
           f"({summary['ms_per_object']:.1f} ms/object; crop {st['crop']:.2f} s, render {st['render']:.2f} s, "
           f"network {st['network']:.2f} s) on {refiner.device}"
+          f"{f' ({threads} thread(s))' if refiner.device.type == 'cpu' else ''}"
           f"{f' (shard {spec})' if spec else ''} -> {out_path}", file=sys.stderr)
     if merged is not None:
         print(f"merged {merged} rows of {spec.count} shards -> {args.out}", file=sys.stderr)

@@ -6,6 +6,8 @@ train ...`); nothing else changes.
 from __future__ import annotations
 
 import argparse
+
+from scflow.commands import add_threads_argument
 import os
 
 HELP = "train an SCFlow refiner on BOP data (synthetic from `scflow synth`, PBR or real)"
@@ -68,12 +70,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-split", default="val", help="split of --val-data (default val)")
     p.add_argument("--val-every", type=int, default=500, metavar="N", help="validation interval in steps")
     p.add_argument("--val-n", type=int, default=256, metavar="N", help="held-out crops per protocol (default 256)")
+    p.add_argument("--pixel-convention", choices=("opencv", "corner"), default=None,
+                   help="pixel convention of the --data images' K: opencv (integer = pixel centre) or corner "
+                        "(BlenderProc PBR / BOP toolkit renders, cx = W/2); default: each dataset's scflow.json, "
+                        "else opencv (docs/bop.md, \"Pixel convention\")")
+    add_threads_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
     from scflow.errors import InputError
     from scflow.train import TrainOptions, train
+    from scflow.runtime import apply_threads_argument
 
+    apply_threads_argument(args)
     if args.workers < 0:
         raise InputError("--workers", f"must be >= 0, got {args.workers}")
     if not args.cache_mb >= 0:
@@ -93,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
                         model_overrides={**_parse_sets(args.model_set, model=True),
                                          **{k: v for k, v in (("lookup", args.lookup), ("pose", args.pose))
                                             if v is not None}},
-                        novel_objects=args.novel_objects, val_data=args.val_data, val_split=args.val_split,
+                        novel_objects=args.novel_objects, pixel_convention=args.pixel_convention,
+                        val_data=args.val_data, val_split=args.val_split,
                         val_every=args.val_every, val_n=args.val_n)
     res = train(opts)
     if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
