@@ -36,14 +36,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from scflow.errors import ScflowError
-    from scflow.runtime import Terminated, sigterm_raises
-
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    from scflow.errors import ScflowError
+    from scflow.runtime import Terminated, sigterm_raises  # imports torch: after --help has been answered
+    # A command sets torch's thread count (--threads); an in-process caller (tests, notebooks) gets its own back.
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
     try:
         with sigterm_raises():
             return int(args._run(args) or 0)
@@ -56,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scflow {args.command}: {'terminated' if term else 'interrupted'}" + (f"; {note}" if note else ""),
               file=sys.stderr)
         return 143 if term else 130
+    finally:
+        if threads is not None:
+            torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

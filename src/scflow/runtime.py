@@ -129,3 +129,57 @@ def sigterm_raises():
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
+
+
+# ------------------------------------------------------------------------------------------ threads
+def auto_threads(cores: int | None = None, load: float | None = None) -> int:
+    """Torch threads for this process: the cores the 1-minute load average leaves free (at least 1).
+
+    On a shared CPU the default (one thread per core) oversubscribes it, and OpenMP threads that wait for
+    each other spin: `scflow refine` took 424-444 ms/object with default threads beside another job and
+    29-33 ms with one thread (issue 17; benchmarks/results/threads.md measures both machines' states)."""
+    cores = int(cores or os.cpu_count() or 1)
+    load = busy_cores() if load is None else float(load)
+    return max(1, min(cores, int(cores - load + 0.5)))
+
+
+def busy_cores() -> float:
+    """How many cores other work keeps busy now: the larger of the 1-minute load average and the processes
+    running at this instant besides this one (Linux /proc/stat; the load average alone lags a new job by a
+    minute)."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        load = 0.0
+    try:
+        with open("/proc/stat") as f:
+            running = next(int(line.split()[1]) for line in f if line.startswith("procs_running"))
+        load = max(load, running - 1)
+    except (OSError, StopIteration, ValueError, IndexError):
+        pass
+    return float(load)
+
+
+def set_threads(threads: str | int = "auto") -> tuple[int, str]:
+    """Apply a --threads value -> (threads now used, why). "auto": OMP_NUM_THREADS when the user set it,
+    else auto_threads(); a number: exactly that many."""
+    if str(threads) == "auto":
+        if os.environ.get("OMP_NUM_THREADS"):
+            return torch.get_num_threads(), "OMP_NUM_THREADS"
+        n = auto_threads()
+        torch.set_num_threads(n)
+        return n, "auto"
+    try:
+        n = int(threads)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise InputError("threads", f"must be auto or a number >= 1, got {threads!r}")
+    torch.set_num_threads(n)
+    return n, "given"
+
+
+def apply_threads_argument(args) -> int:
+    """set_threads(args.threads) for a command (no output: commands print one line per error, and the
+    thread count goes into their summary lines where they have one)."""
+    return set_threads(getattr(args, "threads", "auto"))[0]

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from scflow.commands import add_threads_argument
+
 HELP = "run the demo: perturb GT on the demo split, refine, evaluate, write pictures to --out"
 
 
@@ -18,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", type=int, default=1, help="refinement cycles (default 1)")
     p.add_argument("--no-figures", action="store_true", help="skip the pictures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -25,7 +28,9 @@ def run(args: argparse.Namespace) -> int:
 
     from scflow.demo import run_demo
     from scflow.errors import InputError
+    from scflow.runtime import apply_threads_argument
 
+    apply_threads_argument(args)
     if args.iters is not None and args.iters < 1:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
     if args.cycles < 1:
