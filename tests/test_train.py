@@ -146,6 +146,26 @@ def test_sample_geometry_is_consistent(dataset_root):
     assert b["real"].shape == (16, 3, 64, 64) and 0.0 <= float(b["real"].min()) and float(b["real"].max()) <= 1.0
 
 
+def test_shading_augmentation_closed_form_and_replay():
+    """shade_lighting: zero log gains and gamma 1 are the identity, a constant gain scales (then clips), gamma
+    is a power; and switching p_shading on does not change a sample's other augmentations (its draws come
+    after theirs), so a sample that is not shaded is bit-identical to the run without shading."""
+    from scflow.augment import AugmentParams, augment_crop, shade_lighting
+
+    rng = np.random.default_rng(3)
+    img = rng.random((32, 32, 3), dtype=np.float32) * 0.5
+    assert np.allclose(shade_lighting(img, np.zeros(9), 1.0), img, atol=1e-6)
+    assert np.allclose(shade_lighting(img, np.full(9, np.log(1.5)), 1.0), img * 1.5, atol=1e-5)
+    assert np.allclose(shade_lighting(img, np.zeros(9), 2.0), img ** 2, atol=1e-6)
+    left_lit = shade_lighting(np.full((32, 32, 3), 0.5, np.float32), np.log([2, 1, 0.5] * 3), 1.0)
+    assert left_lit[:, 0].mean() > 0.9 and left_lit[:, -1].mean() < 0.3  # a light from the left
+    off, never, always = AugmentParams(), AugmentParams(p_shading=1e-12), AugmentParams(p_shading=1.0)
+    for seed in range(5):
+        a = augment_crop(img, np.random.default_rng(seed), off)
+        assert np.array_equal(a, augment_crop(img, np.random.default_rng(seed), never))
+        assert not np.array_equal(a, augment_crop(img, np.random.default_rng(seed), always))
+
+
 def test_augmentation_is_seeded_and_bounded():
     from scflow.augment import AugmentParams, augment_crop, hsv_jitter
 

@@ -1,4 +1,4 @@
-"""Augmentation of the real crop (docs/method.md, "Training"): background swap, HSV jitter, blur, Gaussian noise.
+"""Augmentation of the real crop (docs/method.md, "Training"): background swap, HSV jitter, shading, blur, noise.
 
 Each function takes the `numpy.random.Generator` it draws from, so a sample's augmentation is a pure
 function of its seed (exact resume). Images are float32 numpy arrays (S,S,3) RGB in [0,1]: the crops are
@@ -23,10 +23,13 @@ class AugmentParams:
     hsv_jitter: tuple = (0.02, 0.3, 0.3)
     noise_std: float = 0.02
     p_blur: float = 0.2
+    p_shading: float = 0.0        # chance of other lighting: a smooth gain field and a gamma (shade_lighting)
+    shading_std: float = 0.25     # std of the log gain at the field's 3x3 control points, and of log gamma
 
     @classmethod
     def from_train_config(cls, tc) -> "AugmentParams":
-        return cls(tc.p_background, tuple(tc.hsv_jitter), tc.noise_std, tc.p_blur)
+        return cls(tc.p_background, tuple(tc.hsv_jitter), tc.noise_std, tc.p_blur,
+                   getattr(tc, "p_shading", 0.0), getattr(tc, "shading_std", 0.25))
 
 
 def hsv_jitter(img: np.ndarray, dh: float, ds: float, dv: float) -> np.ndarray:
@@ -42,6 +45,18 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     """(H,W,3) -> (H,W,3) blurred with an isotropic Gaussian of `sigma` px (kernel 2*ceil(3 sigma)+1)."""
     k = 2 * int(np.ceil(3.0 * sigma)) + 1
     return cv2.GaussianBlur(img, (k, k), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
+
+
+def shade_lighting(img: np.ndarray, log_gains: np.ndarray, gamma: float) -> np.ndarray:
+    """Other lighting than the renderer's: img (H,W,3) float32 [0,1] times a smooth gain field (the 3x3
+    control points exp(log_gains) interpolated bicubically over the crop: a light from another side, a
+    falloff), then raised to `gamma` (another tone curve). Renders of the same object by another renderer
+    differ from scflow's mostly in such low-frequency shading (benchmarks/foreign_split)."""
+    H, W = img.shape[:2]
+    field = cv2.resize(np.exp(np.asarray(log_gains, dtype=np.float32)).reshape(3, 3), (W, H),
+                       interpolation=cv2.INTER_CUBIC)
+    out = np.clip(img * np.clip(field, 0.2, 5.0)[..., None], 0.0, 1.0)
+    return np.power(out, np.float32(gamma)).astype(np.float32)
 
 
 def swap_background(img: np.ndarray, foreground: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -73,6 +88,12 @@ def augment_crop(img: np.ndarray, rng: np.random.Generator, params: AugmentParam
         fg = foreground() if callable(foreground) else foreground
         out = swap_background(out, np.asarray(fg, dtype=bool), bg)
     out = hsv_jitter(out, dh, ds, dv)
+    if params.p_shading > 0:  # drawn only when on, so runs without it replay their samples exactly
+        u_shade = rng.random()
+        log_gains = rng.normal(0.0, params.shading_std, 9)
+        gamma = float(np.exp(rng.normal(0.0, params.shading_std)))
+        if u_shade < params.p_shading:
+            out = shade_lighting(out, log_gains, gamma)
     if u_blur < params.p_blur and sigma_blur > 0.2:
         out = gaussian_blur(out, sigma_blur)
     if noise_std > 0:

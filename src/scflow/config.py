@@ -141,6 +141,8 @@ class TrainConfig:
     hsv_jitter: tuple = (0.02, 0.3, 0.3)  # max |dh| (fraction of a turn), relative s, v jitter
     noise_std: float = 0.02               # Gaussian pixel noise (images in [0,1])
     p_blur: float = 0.2
+    p_shading: float = 0.0                # other lighting on the real crop (augment.shade_lighting); 0 = off
+    shading_std: float = 0.25
     amp: str = "none"                     # network autocast: "none" (fp32) | "bf16" (CPU AMX / GPU) | "fp16" (CUDA, with
                                           # a GradScaler); set from `scflow train --precision` (runtime.py)
     seed: int = 0
