@@ -26,7 +26,10 @@ $(STAMP): pyproject.toml | sysdeps
 demo: setup
 	$(VENV)/bin/scflow demo
 
+# Lint and format check first (ruff, pinned in the dev extras so formatting is the same everywhere), then the tests.
 test: setup
+	$(PY) -m ruff check src tests benchmarks
+	$(PY) -m ruff format --check src tests benchmarks
 	$(PY) -m pytest -n 2 tests
 
 bench: setup

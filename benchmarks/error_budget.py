@@ -10,6 +10,7 @@ it says what a refiner must get right to pass the demo refiner's bar (ADD(-S)-0.
     python benchmarks/error_budget.py [--data DATASET_DIR] [--split test] [--seed 123]
 Writes benchmarks/results/error_budget.json and .md.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,10 +22,16 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results"
 
 # (label, take rotation from GT, take the centre's direction from GT, take depth from GT)
-PARTS = [("initial (paper noise)", False, False, False), ("rotation exact", True, False, False),
-         ("image-plane direction exact", False, True, False), ("depth exact", False, False, True),
-         ("rotation + direction exact", True, True, False), ("direction + depth exact", False, True, True),
-         ("rotation + depth exact", True, False, True), ("all exact (GT)", True, True, True)]
+PARTS = [
+    ("initial (paper noise)", False, False, False),
+    ("rotation exact", True, False, False),
+    ("image-plane direction exact", False, True, False),
+    ("depth exact", False, False, True),
+    ("rotation + direction exact", True, True, False),
+    ("direction + depth exact", False, True, True),
+    ("rotation + depth exact", True, False, True),
+    ("all exact (GT)", True, True, True),
+]
 
 
 def mix(e0, gt, rot: bool, direction: bool, depth: bool):
@@ -52,6 +59,7 @@ def main(argv=None) -> int:
 
     if args.data is None:
         from scflow.assets import demo_dataset_dir
+
         args.data = str(demo_dataset_dir())
     ds = BopDataset(Path(args.data))
     split = ds.split(args.split)
@@ -66,36 +74,66 @@ def main(argv=None) -> int:
         res = evaluate_detailed(args.data, args.split, est)
         ov = res.report["overall"]
         ad = [row.errors["ad"] for row in res.rows if row.errors is not None]
-        rows.append({"set": label, "rotation_gt": r, "direction_gt": d, "depth_gt": z,
-                     "add_0.1d": ov.get("add_0.1d"), "ar": ov.get("ar"), "mean_add_s_mm": float(np.mean(ad))})
-        print(f"{label:32s} ADD(-S)-0.1d {rows[-1]['add_0.1d']:.3f}  AR {rows[-1]['ar']:.3f}  "
-              f"mean ADD(-S) {rows[-1]['mean_add_s_mm']:.1f} mm", flush=True)
+        rows.append(
+            {
+                "set": label,
+                "rotation_gt": r,
+                "direction_gt": d,
+                "depth_gt": z,
+                "add_0.1d": ov.get("add_0.1d"),
+                "ar": ov.get("ar"),
+                "mean_add_s_mm": float(np.mean(ad)),
+            }
+        )
+        print(
+            f"{label:32s} ADD(-S)-0.1d {rows[-1]['add_0.1d']:.3f}  AR {rows[-1]['ar']:.3f}  "
+            f"mean ADD(-S) {rows[-1]['mean_add_s_mm']:.1f} mm",
+            flush=True,
+        )
     hw = describe()
-    res = {"data": args.data, "split": args.split, "seed": args.seed, "instances": len(init),
-           "noise": "Euler N(0,15 deg) per axis, xy N(0,15 mm), z N(0,50 mm) (as scflow demo)",
-           "mean_abs_noise_mm": {"x": float(np.abs(dt[:, 0]).mean()), "y": float(np.abs(dt[:, 1]).mean()),
-                                 "z": float(np.abs(dt[:, 2]).mean())},
-           "rows": rows, "hardware": {k: hw.get(k) for k in ("cpu", "torch", "gpu")}}
+    res = {
+        "data": args.data,
+        "split": args.split,
+        "seed": args.seed,
+        "instances": len(init),
+        "noise": "Euler N(0,15 deg) per axis, xy N(0,15 mm), z N(0,50 mm) (as scflow demo)",
+        "mean_abs_noise_mm": {
+            "x": float(np.abs(dt[:, 0]).mean()),
+            "y": float(np.abs(dt[:, 1]).mean()),
+            "z": float(np.abs(dt[:, 2]).mean()),
+        },
+        "rows": rows,
+        "hardware": {k: hw.get(k) for k in ("cpu", "torch", "gpu")},
+    }
     out = Path(args.out)
     write_json_atomic(out / "error_budget.json", res)
     n = res["mean_abs_noise_mm"]
-    lines = ["# Error budget of the initial poses (what a refiner must fix)", "",
-             f"{len(init)} instances of `{args.data}` split `{args.split}`, initial poses as `scflow demo` makes them "
-             f"(seed {args.seed}; mean |noise| x {n['x']:.1f}, y {n['y']:.1f}, z {n['z']:.1f} mm). Each row replaces "
-             "parts of every initial pose by the GT's and scores the set with `scflow eval` (no network involved).",
-             "", "| parts taken from the GT | ADD(-S)-0.1d | BOP AR | mean ADD(-S) mm |", "|---|---|---|---|"]
+    lines = [
+        "# Error budget of the initial poses (what a refiner must fix)",
+        "",
+        f"{len(init)} instances of `{args.data}` split `{args.split}`, initial poses as `scflow demo` makes them "
+        f"(seed {args.seed}; mean |noise| x {n['x']:.1f}, y {n['y']:.1f}, z {n['z']:.1f} mm). Each row replaces "
+        "parts of every initial pose by the GT's and scores the set with `scflow eval` (no network involved).",
+        "",
+        "| parts taken from the GT | ADD(-S)-0.1d | BOP AR | mean ADD(-S) mm |",
+        "|---|---|---|---|",
+    ]
     lines += [f"| {r['set']} | {r['add_0.1d']:.3f} | {r['ar']:.3f} | {r['mean_add_s_mm']:.1f} |" for r in rows]
     by = {r["set"]: r["mean_add_s_mm"] for r in rows}
     one = [r["add_0.1d"] for r in rows if r["rotation_gt"] + r["direction_gt"] + r["depth_gt"] == 1]
     two = [r["add_0.1d"] for r in rows if r["rotation_gt"] + r["direction_gt"] + r["depth_gt"] == 2]
-    lines += ["", f"Any one part exact gives ADD(-S)-0.1d {min(one):.2f}-{max(one):.2f}; any two give "
-              f"{min(two):.2f}-{max(two):.2f}. The demo refiner's bar (0.80) needs all three nearly exact, the "
-              "depth included: 0.1 d of a ~140 mm object at ~650 mm is ~2% of the depth, a scale change of about "
-              "1 px at the border of the object in a 128² crop.",
-              "", f"In mean ADD(-S), depth carries the largest share: {by['initial (paper noise)']:.1f} mm initial, "
-              f"{by['depth exact']:.1f} with depth exact, but still {by['rotation + direction exact']:.1f} with "
-              "rotation and direction both exact. A refiner that learns rotation and centring but not yet the scale "
-              "change stays near that last figure."]
+    lines += [
+        "",
+        f"Any one part exact gives ADD(-S)-0.1d {min(one):.2f}-{max(one):.2f}; any two give "
+        f"{min(two):.2f}-{max(two):.2f}. The demo refiner's bar (0.80) needs all three nearly exact, the "
+        "depth included: 0.1 d of a ~140 mm object at ~650 mm is ~2% of the depth, a scale change of about "
+        "1 px at the border of the object in a 128² crop.",
+        "",
+        f"In mean ADD(-S), depth carries the largest share: {by['initial (paper noise)']:.1f} mm initial, "
+        f"{by['depth exact']:.1f} with depth exact, but still {by['rotation + direction exact']:.1f} with "
+        "rotation and direction both exact. A refiner that learns rotation and centring but not yet the scale "
+        "change stays near that last figure.",
+    ]
     write_text_atomic(out / "error_budget.md", "\n".join(lines) + "\n")
     print(f"wrote {out / 'error_budget.json'} and .md")
     return 0

@@ -7,6 +7,7 @@ The ball is scaled to 100 mm and placed so that it fills the crop as an SCFlow c
 the timed runs after one warm-up call, for 256x256 and 128x128 at batch 1 and 16. Writes
 benchmarks/results/render_speed.json and .md (atomically).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,11 @@ def soccerball() -> Mesh:
     scale = 100.0 / float((tm.bounds[1] - tm.bounds[0]).max())
     tex = np.asarray(tm.visual.material.image.convert("RGB"))
     return Mesh(
-        vertices=(tm.vertices * scale).astype(np.float32), faces=tm.faces.astype(np.int64),
-        normals=tm.vertex_normals.astype(np.float32), uv=tm.visual.uv.astype(np.float32), texture=tex,
+        vertices=(tm.vertices * scale).astype(np.float32),
+        faces=tm.faces.astype(np.int64),
+        normals=tm.vertex_normals.astype(np.float32),
+        uv=tm.visual.uv.astype(np.float32),
+        texture=tex,
         name="soccerball",
     )
 
@@ -65,8 +69,13 @@ def time_config(r, B: int, size: int, runs: int, xyz: bool) -> dict:
         secs.append(time.perf_counter() - t0)
     med = statistics.median(secs)
     return {
-        "size": size, "batch": B, "xyz": xyz, "runs": runs, "median_s_per_call": med,
-        "renders_per_s": B / med, "foreground_fraction": float(out.mask.float().mean()),
+        "size": size,
+        "batch": B,
+        "xyz": xyz,
+        "runs": runs,
+        "median_s_per_call": med,
+        "renders_per_s": B / med,
+        "foreground_fraction": float(out.mask.float().mean()),
     }
 
 
@@ -138,28 +147,41 @@ def main(argv=None) -> int:
                 for xyz in (False, True):
                     row = {"backend": be, "culling": bool(r.meshes[1].cull), **time_config(r, B, size, runs, xyz)}
                     rows.append(row)
-                    print(f"{be:6s} {size}x{size} batch {B:2d} xyz {xyz!s:5s}: {row['renders_per_s']:8.1f} "
-                          "renders/s", flush=True)
+                    print(
+                        f"{be:6s} {size}x{size} batch {B:2d} xyz {xyz!s:5s}: {row['renders_per_s']:8.1f} renders/s",
+                        flush=True,
+                    )
         if be == "gl":
             gl_info = r._ctx.info.get("GL_RENDERER")
             floor = [gl_floor(r, B, size, runs) for size in (256, 128) for B in (1, 16)]
             for f in floor:
-                print(f"gl floor {f['size']}x{f['size']} batch {f['batch']:2d}: {f['draws_per_s']:8.1f} draws/s", flush=True)
+                print(
+                    f"gl floor {f['size']}x{f['size']} batch {f['batch']:2d}: {f['draws_per_s']:8.1f} draws/s",
+                    flush=True,
+                )
     import moderngl
 
-    meta = {**describe(), "moderngl": moderngl.__version__, "gl_renderer": gl_info,
-            "mesh": {"name": mesh.name, "faces": int(len(mesh.faces))}}
+    meta = {
+        **describe(),
+        "moderngl": moderngl.__version__,
+        "gl_renderer": gl_info,
+        "mesh": {"name": mesh.name, "faces": int(len(mesh.faces))},
+    }
     OUT.mkdir(parents=True, exist_ok=True)
     write_json_atomic(OUT / "render_speed.json", {"meta": meta, "results": rows, "gl_floor": floor})
     lines = [
-        "# Render speed (renders/s, median of timed runs after warm-up)", "",
+        "# Render speed (renders/s, median of timed runs after warm-up)",
+        "",
         f"CPU: {meta['cpu']} ({meta['cpu_count']} cores, torch threads {meta['torch_threads']}); "
         f"torch {meta['torch']}; moderngl {meta['moderngl']} on {gl_info}; load average at the end "
         f"{json.dumps(meta['load_average'])}.",
-        f"Mesh: {mesh.name}, {len(mesh.faces)} faces, UV texture; closed, so back faces are culled.", "",
+        f"Mesh: {mesh.name}, {len(mesh.faces)} faces, UV texture; closed, so back faces are culled.",
+        "",
         "Outputs: `rgb+depth` is what training, refinement, synthesis and evaluation ask for "
-        "(`render(..., xyz=False)`); `+xyz` adds the model-coordinate map.", "",
-        "| backend | size | batch | outputs | renders/s | ms/call | foreground |", "|---|---|---|---|---|---|---|",
+        "(`render(..., xyz=False)`); `+xyz` adds the model-coordinate map.",
+        "",
+        "| backend | size | batch | outputs | renders/s | ms/call | foreground |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         lines.append(
@@ -168,10 +190,15 @@ def main(argv=None) -> int:
             f"| {1000 * row['median_s_per_call']:.2f} | {row['foreground_fraction']:.2f} |"
         )
     if floor:
-        lines += ["", "GL floor on this machine: the same triangles, viewports and framebuffer drawn with a minimal "
-                  "shader pair (no texture, shading or exact depth, no readback), i.e. what llvmpipe itself costs:", "",
-                  "| size | batch | draws/s |", "|---|---|---|",
-                  *[f"| {f['size']}x{f['size']} | {f['batch']} | {f['draws_per_s']:.1f} |" for f in floor]]
+        lines += [
+            "",
+            "GL floor on this machine: the same triangles, viewports and framebuffer drawn with a minimal "
+            "shader pair (no texture, shading or exact depth, no readback), i.e. what llvmpipe itself costs:",
+            "",
+            "| size | batch | draws/s |",
+            "|---|---|---|",
+            *[f"| {f['size']}x{f['size']} | {f['batch']} | {f['draws_per_s']:.1f} |" for f in floor],
+        ]
     write_text_atomic(OUT / "render_speed.md", "\n".join(lines) + "\n")
     return 0
 

@@ -19,12 +19,12 @@ Writes benchmarks/results/soak.json and soak.md (with --quick: soak_quick.*, a s
     --soak-preset tiny makes (b) several times faster)
     python benchmarks/soak.py --quick              # 200 instances + 500 calls, to check that it works
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -110,9 +110,28 @@ def repeated_split(root: Path, n_instances: int, seed: int = 0):
 
 def refine_peak(ds: Path, init_csv: Path, ckpt: Path, out: Path, args) -> dict:
     """Run `python -m scflow refine` in a child; -> wall time, exit code, the child's peak RSS (MB)."""
-    cmd = [sys.executable, "-m", "scflow", "refine", str(ds), "--init", str(init_csv), "--out", str(out),
-           "--checkpoint", str(ckpt), "--device", "cpu", "--iters", str(args.iters), "--no-progress",
-           "--batch-size", str(args.batch_size), "--memory-mb", str(args.memory_mb)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "scflow",
+        "refine",
+        str(ds),
+        "--init",
+        str(init_csv),
+        "--out",
+        str(out),
+        "--checkpoint",
+        str(ckpt),
+        "--device",
+        "cpu",
+        "--iters",
+        str(args.iters),
+        "--no-progress",
+        "--batch-size",
+        str(args.batch_size),
+        "--memory-mb",
+        str(args.memory_mb),
+    ]
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     err = p.stderr.read().decode(errors="replace")
@@ -142,13 +161,22 @@ def load_test(tmp: Path, args) -> dict:
     full_run = refine_peak(ds, tmp / "init_full.csv", ckpt, tmp / "out_full.csv", args)
     n_out = sum(1 for _ in open(tmp / "out_full.csv")) - 1
     grow = full_run["peak_rss_mb"] - small_run["peak_rss_mb"]
-    return {"instances": len(rows), "images": len({e.im_id for e in rows}), "rows_written": n_out,
-            "small_instances": len(small), "preset": "cpu (random weights)", "iters": args.iters,
-            "batch_size": args.batch_size, "memory_mb": args.memory_mb,
-            "instances_per_network_call": chunk_size(args.batch_size, get_preset("cpu")[0].crop_size, args.memory_mb),
-            "full": full_run, "small": small_run, "peak_growth_mb": round(grow, 1),
-            "ms_per_instance": round(1000 * full_run["wall_s"] / len(rows), 1),
-            "bounded": bool(grow < args.max_peak_growth_mb and n_out == len(rows))}
+    return {
+        "instances": len(rows),
+        "images": len({e.im_id for e in rows}),
+        "rows_written": n_out,
+        "small_instances": len(small),
+        "preset": "cpu (random weights)",
+        "iters": args.iters,
+        "batch_size": args.batch_size,
+        "memory_mb": args.memory_mb,
+        "instances_per_network_call": chunk_size(args.batch_size, get_preset("cpu")[0].crop_size, args.memory_mb),
+        "full": full_run,
+        "small": small_run,
+        "peak_growth_mb": round(grow, 1),
+        "ms_per_instance": round(1000 * full_run["wall_s"] / len(rows), 1),
+        "bounded": bool(grow < args.max_peak_growth_mb and n_out == len(rows)),
+    }
 
 
 def soak_test(tmp: Path, args) -> dict:
@@ -162,8 +190,9 @@ def soak_test(tmp: Path, args) -> dict:
 
     info = load_models_info(demo_models_dir() / "models_info.json")
     ids = sorted(info)
-    ckpt = random_checkpoint(tmp / "ckpt" / f"{args.soak_preset}_soak", args.soak_preset, ids,
-                             [float(info[o].diameter) for o in ids])
+    ckpt = random_checkpoint(
+        tmp / "ckpt" / f"{args.soak_preset}_soak", args.soak_preset, ids, [float(info[o].diameter) for o in ids]
+    )
     split = BopDataset(demo_dataset_dir()).split("test")
     rows = perturbed_initial_poses(split, "paper", 0)
     imgs = {(s, im): split.rgb(s, im) for s in split.scene_ids for im in split.image_ids(s)}
@@ -184,36 +213,62 @@ def soak_test(tmp: Path, args) -> dict:
     rss = np.array([s[1] for s in samples])
     slope = float(np.polyfit(calls, rss, 1)[0] * 1000) if len(samples) > 1 else 0.0
     growth = float(rss[-1] - rss[0]) if len(samples) else 0.0
-    return {"calls": args.calls, "warmup": args.warmup, "every": args.every, "preset": f"{args.soak_preset} "
-            "(random weights), iters 1, batch 1, one instance per call", "wall_s": round(wall, 1),
-            "ms_per_call": round(1000 * wall / args.calls, 2), "rss_mb": [[int(c), round(r, 2)] for c, r in samples],
-            "growth_mb": round(growth, 2), "slope_mb_per_1000_calls": round(slope, 3),
-            "max_growth_mb": args.max_growth_mb, "pass": bool(growth < args.max_growth_mb)}
+    return {
+        "calls": args.calls,
+        "warmup": args.warmup,
+        "every": args.every,
+        "preset": f"{args.soak_preset} (random weights), iters 1, batch 1, one instance per call",
+        "wall_s": round(wall, 1),
+        "ms_per_call": round(1000 * wall / args.calls, 2),
+        "rss_mb": [[int(c), round(r, 2)] for c, r in samples],
+        "growth_mb": round(growth, 2),
+        "slope_mb_per_1000_calls": round(slope, 3),
+        "max_growth_mb": args.max_growth_mb,
+        "pass": bool(growth < args.max_growth_mb),
+    }
 
 
 def write_md(path: Path, res: dict, cmd: str) -> None:
     """Markdown of whichever parts ran ((a) load, (b) soak)."""
     a, b, hw = res.get("load"), res.get("soak"), res["hardware"]
-    lines = [f"# soak{' (quick smoke run, not the full benchmark)' if res['quick'] else ''}", "",
-             f"`{cmd}`", ""]
+    lines = [f"# soak{' (quick smoke run, not the full benchmark)' if res['quick'] else ''}", "", f"`{cmd}`", ""]
     if a is not None:
-        lines += ["## (a) one refine call on many instances, under a memory budget", "",
-             f"`scflow refine` subprocess, {a['preset']}, iters {a['iters']}, batch size {a['batch_size']}, "
-             f"--memory-mb {a['memory_mb']} ({a['instances_per_network_call']} instances per network call); demo split repeated to {a['images']} images.", "",
-             "| run | instances | wall s | peak RSS MB |", "|---|---|---|---|",
-             f"| small | {a['small_instances']} | {a['small']['wall_s']} | {a['small']['peak_rss_mb']} |",
-             f"| full | {a['instances']} | {a['full']['wall_s']} | {a['full']['peak_rss_mb']} |", "",
-             f"Peak growth from {a['small_instances']} to {a['instances']} instances: {a['peak_growth_mb']} MB "
-             f"(bounded: {a['bounded']}); {a['ms_per_instance']} ms/instance; {a['rows_written']} rows written.", ""]
+        lines += [
+            "## (a) one refine call on many instances, under a memory budget",
+            "",
+            f"`scflow refine` subprocess, {a['preset']}, iters {a['iters']}, batch size {a['batch_size']}, "
+            f"--memory-mb {a['memory_mb']} ({a['instances_per_network_call']} instances per network call); "
+            f"demo split repeated to {a['images']} images.",
+            "",
+            "| run | instances | wall s | peak RSS MB |",
+            "|---|---|---|---|",
+            f"| small | {a['small_instances']} | {a['small']['wall_s']} | {a['small']['peak_rss_mb']} |",
+            f"| full | {a['instances']} | {a['full']['wall_s']} | {a['full']['peak_rss_mb']} |",
+            "",
+            f"Peak growth from {a['small_instances']} to {a['instances']} instances: {a['peak_growth_mb']} MB "
+            f"(bounded: {a['bounded']}); {a['ms_per_instance']} ms/instance; {a['rows_written']} rows written.",
+            "",
+        ]
     if b is not None:
-        lines += ["## (b) many single-instance refine calls", "",
-             f"{b['calls']} calls of `Refiner.refine`, {b['preset']}; RSS every {b['every']} calls after "
-             f"{b['warmup']} warm-up calls; {b['ms_per_call']} ms/call.", "",
-             f"RSS growth after warm-up: **{b['growth_mb']} MB** (slope {b['slope_mb_per_1000_calls']} MB per "
-             f"1000 calls); pass (growth < {b['max_growth_mb']} MB): **{b['pass']}**.", "",
-             "| calls | RSS MB |", "|---|---|", *[f"| {c} | {r} |" for c, r in b["rss_mb"]], ""]
-    lines += [f"Hardware: {hw['cpu']}, {hw['cores']} cores, torch {hw['torch']} ({hw['torch_threads']} threads); "
-             f"load average (1 min) {hw['load_avg_1min_at_start']:.2f} at start.", ""]
+        lines += [
+            "## (b) many single-instance refine calls",
+            "",
+            f"{b['calls']} calls of `Refiner.refine`, {b['preset']}; RSS every {b['every']} calls after "
+            f"{b['warmup']} warm-up calls; {b['ms_per_call']} ms/call.",
+            "",
+            f"RSS growth after warm-up: **{b['growth_mb']} MB** (slope {b['slope_mb_per_1000_calls']} MB per "
+            f"1000 calls); pass (growth < {b['max_growth_mb']} MB): **{b['pass']}**.",
+            "",
+            "| calls | RSS MB |",
+            "|---|---|",
+            *[f"| {c} | {r} |" for c, r in b["rss_mb"]],
+            "",
+        ]
+    lines += [
+        f"Hardware: {hw['cpu']}, {hw['cores']} cores, torch {hw['torch']} ({hw['torch_threads']} threads); "
+        f"load average (1 min) {hw['load_avg_1min_at_start']:.2f} at start.",
+        "",
+    ]
     from scflow.io_utils import write_text_atomic
 
     write_text_atomic(path, "\n".join(lines))
@@ -250,8 +305,11 @@ def main(argv=None) -> int:
     from scflow.io_utils import write_json_atomic
 
     res["load_avg_1min_at_end"] = (load_average() or [float("nan")])[0]
-    name = "soak_quick" if args.quick else ("soak" if not (args.skip_load or args.skip_soak)
-                                            else "soak_calls" if args.skip_load else "soak_load")
+    name = (
+        "soak_quick"
+        if args.quick
+        else ("soak" if not (args.skip_load or args.skip_soak) else "soak_calls" if args.skip_load else "soak_load")
+    )
 
     cmd = "python benchmarks/soak.py " + " ".join(argv if argv is not None else sys.argv[1:])
     write_json_atomic(RESULTS / f"{name}.json", res)

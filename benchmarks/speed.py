@@ -13,6 +13,7 @@ fresh subprocess; the targets with pass/miss. A time budget keeps a full CPU run
 CUDA run under ~4: configurations whose predicted cost exceeds what is left are skipped and listed.
 Writes OUT/speed.json and OUT/speed.md atomically.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -85,8 +86,15 @@ class Bench:
         key = (preset, method)
         if key not in self.refiners:
             model, cfg = st.build(preset, method, self.dev)
-            ref = Refiner(model, cfg, {"object_ids": sorted(self.meshes)}, self.meshes, device=self.dev,
-                          renderer=self.renderer, batch_size=max(self.args.batches))
+            ref = Refiner(
+                model,
+                cfg,
+                {"object_ids": sorted(self.meshes)},
+                self.meshes,
+                device=self.dev,
+                renderer=self.renderer,
+                batch_size=max(self.args.batches),
+            )
             ref.prepare(sorted(self.meshes))
             self.refiners[key] = ref
         return self.refiners[key]
@@ -114,8 +122,10 @@ class Bench:
         imgs, K, ids, T0, im_idx = self.scene.take(batch)
         m = st.measure(lambda: ref.refine(imgs, K, ids, T0, im_idx), self.dev, a.warmup, a.repeats, a.max_s)
         per = lambda s: 1000.0 * s / batch  # noqa: E731
-        stages = {k: per(statistics.median(o.timings[k] for o in m["outs"]))
-                  for k in ("check", "crop", "render", "network", "total")}
+        stages = {
+            k: per(statistics.median(o.timings[k] for o in m["outs"]))
+            for k in ("check", "crop", "render", "network", "total")
+        }
 
         def profile():
             tm = st.StageTimer(self.dev)
@@ -127,13 +137,25 @@ class Bench:
         keys = sorted({k for o in pm["outs"] for k in o})
         prof = {k: per(statistics.median(o.get(k, 0.0) for o in pm["outs"])) for k in keys}
         iters = ref.iters
-        row = {"device": str(self.dev), "preset": preset, "method": method, "batch": batch, "iters": iters,
-               "crop_size": ref.crop_size,
-               "e2e": {"median_s_per_call": m["median_s"], "ms_per_object": per(m["median_s"]),
-                       "objects_per_s": batch / m["median_s"], "runs": m["runs"], "warmup": a.warmup},
-               "refiner_stages_ms_per_object": stages, "stages_ms_per_object": prof,
-               "per_iteration_ms_per_object": {k: prof[k] / iters for k in st.PER_ITERATION if k in prof},
-               "profile_runs": pm["runs"]}
+        row = {
+            "device": str(self.dev),
+            "preset": preset,
+            "method": method,
+            "batch": batch,
+            "iters": iters,
+            "crop_size": ref.crop_size,
+            "e2e": {
+                "median_s_per_call": m["median_s"],
+                "ms_per_object": per(m["median_s"]),
+                "objects_per_s": batch / m["median_s"],
+                "runs": m["runs"],
+                "warmup": a.warmup,
+            },
+            "refiner_stages_ms_per_object": stages,
+            "stages_ms_per_object": prof,
+            "per_iteration_ms_per_object": {k: prof[k] / iters for k in st.PER_ITERATION if k in prof},
+            "profile_runs": pm["runs"],
+        }
         if batch == min(a.batches):  # the profile must reproduce the model's own forward
             tm = st.StageTimer(self.dev)
             inp, _ = st.network_inputs(ref, self.scene, batch, tm)
@@ -143,8 +165,11 @@ class Bench:
             row["profile_check_max_abs_diff"] = float((T_fwd - T_prof).abs().max())
         self.rows.append(row)
         e = row["e2e"]
-        print(f"[{self.dev.type}] {preset:5s} {method:6s} batch {batch:3d}: {e['ms_per_object']:8.2f} ms/object "
-              f"{e['objects_per_s']:7.1f} obj/s ({e['runs']} runs)", flush=True)
+        print(
+            f"[{self.dev.type}] {preset:5s} {method:6s} batch {batch:3d}: {e['ms_per_object']:8.2f} ms/object "
+            f"{e['objects_per_s']:7.1f} obj/s ({e['runs']} runs)",
+            flush=True,
+        )
         return row
 
     # ---------------------------------------------------------------------------------- optimisation steps
@@ -160,31 +185,55 @@ class Bench:
         meas = lambda fn, rep=a.repeats: st.measure(fn, dev, a.warmup, rep, a.max_s)["median_s"]  # noqa: E731
 
         def add(step, base, opt, note="", base_name="off", opt_name="on"):
-            out.append({"step": step, "preset": preset, "batch": batch, "device": str(dev), "baseline": base_name,
-                        "optimised": opt_name, "baseline_ms_per_object": None if base is None else ms(base),
-                        "optimised_ms_per_object": None if opt is None else ms(opt),
-                        "speedup": None if (base is None or opt is None) else base / opt, "note": note})
+            out.append(
+                {
+                    "step": step,
+                    "preset": preset,
+                    "batch": batch,
+                    "device": str(dev),
+                    "baseline": base_name,
+                    "optimised": opt_name,
+                    "baseline_ms_per_object": None if base is None else ms(base),
+                    "optimised_ms_per_object": None if opt is None else ms(opt),
+                    "speedup": None if (base is None or opt is None) else base / opt,
+                    "note": note,
+                }
+            )
 
         # 1. Rendering: every instance of the chunk in one call vs one call per instance.
         batched = meas(lambda: self.renderer.render(ids, T, Kc, (S, S)))
-        single = meas(lambda: [self.renderer.render([ids[i]], T[i:i + 1], Kc[i:i + 1], (S, S))
-                               for i in range(batch)])
-        add("batched rendering", single, batched, f"{type(self.renderer).__name__}", "one call per instance",
-            "one call for the chunk")
+        single = meas(
+            lambda: [self.renderer.render([ids[i]], T[i : i + 1], Kc[i : i + 1], (S, S)) for i in range(batch)]
+        )
+        add(
+            "batched rendering",
+            single,
+            batched,
+            f"{type(self.renderer).__name__}",
+            "one call per instance",
+            "one call for the chunk",
+        )
         # 2. Correlation: one batched matmul and the pyramid built once vs per sample and per iteration.
         with torch.inference_mode():
             f_r, f_q = model.fnet(torch.cat([inp[1], inp[0]], 0)).chunk(2, 0)
             once = meas(lambda: CorrBlock(f_r, f_q, cfg.corr_levels, cfg.corr_radius))
             naive = meas(lambda: st.naive_correlation(f_r, f_q, cfg.corr_levels, cfg.iters), min(3, a.repeats))
-            add("correlation: batched matmul, pyramid once", naive, once,
+            add(
+                "correlation: batched matmul, pyramid once",
+                naive,
+                once,
                 f"all {cfg.iters} iterations; naive = a matmul per sample and a new pyramid per iteration",
-                "per sample, per iteration", "batched, once")
+                "per sample, per iteration",
+                "batched, once",
+            )
             # 3. Lookup: vectorised grid_sample vs a Python loop over source pixels (one iteration).
             corr = CorrBlock(f_r, f_q, cfg.corr_levels, cfg.corr_radius)
             hs = S // 8
             g = torch.Generator(device="cpu").manual_seed(0)
-            coords = (torch.stack(torch.meshgrid(torch.arange(hs), torch.arange(hs), indexing="xy"))[None]
-                      .float() + torch.randn(batch, 2, hs, hs, generator=g)).to(dev)
+            coords = (
+                torch.stack(torch.meshgrid(torch.arange(hs), torch.arange(hs), indexing="xy"))[None].float()
+                + torch.randn(batch, 2, hs, hs, generator=g)
+            ).to(dev)
             vec = meas(lambda: corr(coords))
             npx = a.naive_pixels
             t0 = time.perf_counter()
@@ -193,9 +242,14 @@ class Bench:
             naive_px = (time.perf_counter() - t0) / n  # seconds per source pixel
             want = corr(coords).permute(0, 2, 3, 1).reshape(-1, ref_rows.shape[1])[:n]
             diff = float((want - ref_rows).abs().max())
-            add("lookup without Python loops over pixels", naive_px * batch * hs * hs, vec,
+            add(
+                "lookup without Python loops over pixels",
+                naive_px * batch * hs * hs,
+                vec,
                 f"one iteration; naive timed on {n} pixels and scaled to {batch}x{hs}x{hs}; max |diff| {diff:.1e}",
-                "loop over pixels", "one grid_sample per level")
+                "loop over pixels",
+                "one grid_sample per level",
+            )
 
         net_s = self._network_s(preset, batch)
         fwd_est = 2 * min((a.warmup + a.repeats) * net_s, 1.5 * a.max_s + net_s)  # two capped measurements
@@ -214,8 +268,14 @@ class Bench:
 
         precs = ["bf16", "fp16"] if dev.type == "cuda" else (["bf16"] if cpu_has_bf16() else [])
         if not precs:
-            add("bf16 autocast", None, None, "skipped: this CPU has neither AMX-BF16 nor AVX512-BF16 "
-                "(bf16 would be emulated and slower)", "fp32", "bf16")
+            add(
+                "bf16 autocast",
+                None,
+                None,
+                "skipped: this CPU has neither AMX-BF16 nor AVX512-BF16 (bf16 would be emulated and slower)",
+                "fp32",
+                "bf16",
+            )
         for p in precs:
             if budget.allows(f"{preset} {p} ablation", fwd_est / 2):
                 with torch.inference_mode():
@@ -288,6 +348,7 @@ def _round_trip(module, inputs, output) -> None:
 
 # -------------------------------------------------------------------------------------- memory (subprocess)
 
+
 def _reset_peak_rss() -> bool:
     """Reset the kernel's RSS high-water mark (what ru_maxrss reports) to the current RSS (Linux >= 4.0)."""
     try:
@@ -300,7 +361,7 @@ def _reset_peak_rss() -> bool:
 
 def _rss_mb() -> float:
     with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def _hwm_mb() -> float | None:
@@ -334,8 +395,15 @@ def memory_child(spec: dict) -> int:
     scene = st.Scene(torch.from_numpy(d["images"]), d["K"], d["obj_ids"].tolist(), d["poses"], d["image_index"])
     meshes = load_models(demo_models_dir())
     model, cfg = st.build(spec["preset"], "scflow", dev)
-    ref = Refiner(model, cfg, {"object_ids": sorted(meshes)}, meshes, device=dev, batch_size=spec["batch"],
-                  memory_budget_mb=spec.get("budget_mb"))
+    ref = Refiner(
+        model,
+        cfg,
+        {"object_ids": sorted(meshes)},
+        meshes,
+        device=dev,
+        batch_size=spec["batch"],
+        memory_budget_mb=spec.get("budget_mb"),
+    )
     ref.prepare(sorted(meshes))
     n = spec["instances"]
     args_n = scene.take(n)
@@ -348,7 +416,7 @@ def memory_child(spec: dict) -> int:
             base = torch.cuda.memory_allocated(dev)
             fn()
             torch.cuda.synchronize(dev)
-            return (torch.cuda.max_memory_allocated(dev) - base) / 2 ** 20
+            return (torch.cuda.max_memory_allocated(dev) - base) / 2**20
         if _reset_peak_rss() and _hwm_mb() is not None:
             base = _rss_mb()
             fn()
@@ -358,12 +426,27 @@ def memory_child(spec: dict) -> int:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - base
 
     peak = peak_of(lambda: ref.refine(*args_n))
-    measure = ("torch.cuda.max_memory_allocated" if dev.type == "cuda" else
-               "VmHWM after resetting the high-water mark" if resettable and _hwm_mb() is not None
-               else "ru_maxrss delta (no reset)")
-    print(json.dumps({"preset": spec["preset"], "batch": spec["batch"], "instances": n, "chunk": ref.batch_size,
-                      "budget_mb": spec.get("budget_mb"), "peak_mb": peak,
-                      "per_instance_mb": peak / n, "measure": measure}))
+    measure = (
+        "torch.cuda.max_memory_allocated"
+        if dev.type == "cuda"
+        else "VmHWM after resetting the high-water mark"
+        if resettable and _hwm_mb() is not None
+        else "ru_maxrss delta (no reset)"
+    )
+    print(
+        json.dumps(
+            {
+                "preset": spec["preset"],
+                "batch": spec["batch"],
+                "instances": n,
+                "chunk": ref.batch_size,
+                "budget_mb": spec.get("budget_mb"),
+                "peak_mb": peak,
+                "per_instance_mb": peak / n,
+                "measure": measure,
+            }
+        )
+    )
     return 0
 
 
@@ -391,6 +474,7 @@ def _marginals(memory: list[dict]) -> None:
 
 
 # -------------------------------------------------------------------------------------- main
+
 
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -459,29 +543,62 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "scene.npz")
             s = bench.scene
-            np.savez(path, images=s.images.numpy(), K=s.K, obj_ids=np.array(s.obj_ids), poses=s.poses,
-                     image_index=s.image_index)
+            np.savez(
+                path,
+                images=s.images.numpy(),
+                K=s.K,
+                obj_ids=np.array(s.obj_ids),
+                poses=s.poses,
+                image_index=s.image_index,
+            )
             for b in a.batches:
                 for p in a.presets:
                     call = bench.estimate_call_s(p, "scflow", b) or 1.0
                     if budget.allows(f"memory {p} batch {b}", 15 + 2 * call):
-                        memory.append(run_memory(bench, {"preset": p, "batch": b, "instances": b}, path,
-                                                 min(600.0, 60 + 4 * call)))
+                        memory.append(
+                            run_memory(
+                                bench, {"preset": p, "batch": b, "instances": b}, path, min(600.0, 60 + 4 * call)
+                            )
+                        )
             p = a.presets[0] if dev.type == "cpu" or "paper" not in a.presets else "paper"
             n = a.memory_instances
             call = (bench.estimate_call_s(p, "scflow", max(a.batches)) or 1.0) / max(a.batches)
             if budget.allows(f"memory {p} {n} instances", 15 + call * n):
-                memory.append(run_memory(bench, {"preset": p, "batch": max(a.batches), "instances": n,
-                                                 "budget_mb": a.memory_budget_mb}, path, 60 + 3 * call * n))
+                memory.append(
+                    run_memory(
+                        bench,
+                        {"preset": p, "batch": max(a.batches), "instances": n, "budget_mb": a.memory_budget_mb},
+                        path,
+                        60 + 3 * call * n,
+                    )
+                )
     _marginals(memory)
     meta["load_average_end"] = load_average()
     meta["wall_s"] = time.perf_counter() - budget.t0
-    res = {"schema": SCHEMA, "meta": meta,
-           "settings": {k: getattr(a, k) for k in ("presets", "methods", "batches", "repeats", "warmup", "quick",
-                                                   "max_s", "memory_budget_mb", "memory_instances")},
-           "results": bench.rows, "ratios": speed_report.ratios(bench.rows),
-           "structural_ratios": speed_report.structural_ratios(bench.rows), "ablations": ablations,
-           "memory": memory, "skipped": budget.skipped}
+    res = {
+        "schema": SCHEMA,
+        "meta": meta,
+        "settings": {
+            k: getattr(a, k)
+            for k in (
+                "presets",
+                "methods",
+                "batches",
+                "repeats",
+                "warmup",
+                "quick",
+                "max_s",
+                "memory_budget_mb",
+                "memory_instances",
+            )
+        },
+        "results": bench.rows,
+        "ratios": speed_report.ratios(bench.rows),
+        "structural_ratios": speed_report.structural_ratios(bench.rows),
+        "ablations": ablations,
+        "memory": memory,
+        "skipped": budget.skipped,
+    }
     res["targets"] = speed_report.targets(res)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -4,6 +4,7 @@ the timed runs. Writes OUT/speed_compile.json and .md.
 
     python benchmarks/speed_compile.py [--presets cpu,paper] [--batch-sizes 1,8,32] [--repeats 5]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,36 +54,61 @@ def main(argv=None) -> int:
                 # towards the cache-size limit and silently leave this one eager
                 torch._dynamo.reset()
                 model, cfg = st.build(preset, "scflow", dev)
-                ref = Refiner(model, cfg, {"object_ids": ids}, meshes, device=dev, renderer=renderer,
-                              batch_size=B, compile=mode == "compiled")
+                ref = Refiner(
+                    model,
+                    cfg,
+                    {"object_ids": ids},
+                    meshes,
+                    device=dev,
+                    renderer=renderer,
+                    batch_size=B,
+                    compile=mode == "compiled",
+                )
                 ref.prepare(ids)
                 t0 = time.perf_counter()
                 ref.refine(*args)  # the first call pays the compile
                 first = time.perf_counter() - t0
                 m = st.measure(lambda: ref.refine(*args), dev, a.warmup, a.repeats, a.max_s)
-                res[mode] = {"ms_per_object": 1000 * m["median_s"] / B, "first_call_s": first,
-                             "runs": m.get("runs"), "compiled": getattr(ref, "_compiled", False)}
-            row = {"preset": preset, "batch": B, **{f"{k}_{m}": v for m, d in res.items() for k, v in d.items()},
-                   "speedup": res["eager"]["ms_per_object"] / res["compiled"]["ms_per_object"]}
+                res[mode] = {
+                    "ms_per_object": 1000 * m["median_s"] / B,
+                    "first_call_s": first,
+                    "runs": m.get("runs"),
+                    "compiled": getattr(ref, "_compiled", False),
+                }
+            row = {
+                "preset": preset,
+                "batch": B,
+                **{f"{k}_{m}": v for m, d in res.items() for k, v in d.items()},
+                "speedup": res["eager"]["ms_per_object"] / res["compiled"]["ms_per_object"],
+            }
             rows.append(row)
-            print(f"{preset} batch {B:2d}: eager {row['ms_per_object_eager']:.1f} ms/object, compiled "
-                  f"{row['ms_per_object_compiled']:.1f} ({row['speedup']:.2f}x; first call {row['first_call_s_compiled']:.0f} s)",
-                  flush=True)
+            print(
+                f"{preset} batch {B:2d}: eager {row['ms_per_object_eager']:.1f} ms/object, compiled "
+                f"{row['ms_per_object_compiled']:.1f} ({row['speedup']:.2f}x; "
+                f"first call {row['first_call_s_compiled']:.0f} s)",
+                flush=True,
+            )
     meta = describe(dev)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "speed_compile.json", {"meta": meta, "rows": rows})
-    lines = ["# `Refiner(compile=True)` end to end (torch.compile of the update block)", "",
-             f"CPU: {meta['cpu']} ({meta['cpu_count']} cores, torch threads {meta['torch_threads']}); torch "
-             f"{meta['torch']}; load average at the end {meta['load_average']}. Random-weight models, the demo "
-             "meshes, speed_stages.make_scene (640x480, 4 objects per image, 8 iterations). Eager and compiled "
-             "Refiners in one process on the same inputs; median of the timed runs after warm-up; the first "
-             "call (compile) is reported separately.", "",
-             "| preset | batch | eager ms/object | compiled ms/object | speed-up | first compiled call s | runs |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "# `Refiner(compile=True)` end to end (torch.compile of the update block)",
+        "",
+        f"CPU: {meta['cpu']} ({meta['cpu_count']} cores, torch threads {meta['torch_threads']}); torch "
+        f"{meta['torch']}; load average at the end {meta['load_average']}. Random-weight models, the demo "
+        "meshes, speed_stages.make_scene (640x480, 4 objects per image, 8 iterations). Eager and compiled "
+        "Refiners in one process on the same inputs; median of the timed runs after warm-up; the first "
+        "call (compile) is reported separately.",
+        "",
+        "| preset | batch | eager ms/object | compiled ms/object | speed-up | first compiled call s | runs |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['preset']} | {r['batch']} | {r['ms_per_object_eager']:.1f} | {r['ms_per_object_compiled']:.1f} "
-                     f"| {r['speedup']:.2f}x | {r['first_call_s_compiled']:.1f} | {r['runs_eager']}/{r['runs_compiled']} |")
+        lines.append(
+            f"| {r['preset']} | {r['batch']} | {r['ms_per_object_eager']:.1f} | {r['ms_per_object_compiled']:.1f} "
+            f"| {r['speedup']:.2f}x | {r['first_call_s_compiled']:.1f} | {r['runs_eager']}/{r['runs_compiled']} |"
+        )
     write_text_atomic(out / "speed_compile.md", "\n".join(lines) + "\n")
     return 0
 

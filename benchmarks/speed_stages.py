@@ -6,6 +6,7 @@ The per-stage profile runs `SCFlow.forward` itself with a device synchronisation
 (forward hooks on its modules, timed wrappers on its stage methods and its pose step, `stage_timers`); its
 final pose is compared with an untimed forward so that a wrapper that changed the result would show.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,8 +28,8 @@ from scflow.model.scflow import SCFlow
 
 IMAGE_HW = (480, 640)
 K_IMAGE = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
-PER_IMAGE = 4          # instances per image (a 2x2 grid of objects)
-BASE_INSTANCES = 32    # distinct instances; larger requests tile them
+PER_IMAGE = 4  # instances per image (a 2x2 grid of objects)
+BASE_INSTANCES = 32  # distinct instances; larger requests tile them
 
 
 def sync(dev: torch.device) -> None:
@@ -61,13 +62,15 @@ def measure(fn, dev: torch.device, warmup: int, repeats: int, max_s: float) -> d
 
 # ------------------------------------------------------------------------------------------ models
 
+
 def model_config(preset: str, method: str) -> ModelConfig:
     """The preset's SCFlow config, or the PFA baseline on the same trunk: free lookup (the network's
     own flow), RANSAC-PnP (EPnP, 3 px, 100 iterations, <= 1000 points) and 12 iterations."""
     cfg, _ = get_preset(preset)
     if method == "pfa":
-        cfg = dataclasses.replace(cfg, lookup="free", pose="pnp", iters=12, pnp_reproj_px=3.0,
-                                  pnp_iters=100, pnp_max_points=1000)
+        cfg = dataclasses.replace(
+            cfg, lookup="free", pose="pnp", iters=12, pnp_reproj_px=3.0, pnp_iters=100, pnp_max_points=1000
+        )
     return cfg
 
 
@@ -83,8 +86,7 @@ class PFAOnce(nn.Module):
 
     def forward(self, real, render, depth0, K, T0, obj_index, iters=None, return_flows=True):
         # the free lookup accumulates its full-resolution flow, so "last" costs what True does
-        o = self.net(real, render, depth0, K, T0, obj_index, iters=iters, run_pnp=False,
-                     return_flows=return_flows)
+        o = self.net(real, render, depth0, K, T0, obj_index, iters=iters, run_pnp=False, return_flows=return_flows)
         frame = self.net.geometry(depth0.float(), K.float(), T0.float(), obj_index)
         masks = o.get("masks") or [None]
         it = Iterate(None, None, None, None, flow_full=o["flows"][-1].float(), mask_full=masks[-1])
@@ -111,6 +113,7 @@ def build(preset: str, method: str, dev: torch.device, seed: int = 0) -> tuple[n
 
 # ------------------------------------------------------------------------------------------ scene
 
+
 @dataclasses.dataclass
 class Scene:
     """images (I,3,H,W) float [0,1] CPU, K (3,3), obj_ids, poses (N,4,4) initial, image_index (N,)."""
@@ -127,8 +130,13 @@ class Scene:
         used = sorted(set(self.image_index[idx].tolist()))
         remap = {im: j for j, im in enumerate(used)}
         imgs = [self.images[i] for i in used]
-        return (imgs, self.K, [self.obj_ids[i] for i in idx], self.poses[idx],
-                np.array([remap[int(i)] for i in self.image_index[idx]]))
+        return (
+            imgs,
+            self.K,
+            [self.obj_ids[i] for i in idx],
+            self.poses[idx],
+            np.array([remap[int(i)] for i in self.image_index[idx]]),
+        )
 
 
 def make_scene(renderer, obj_ids: list, n: int = BASE_INSTANCES, seed: int = 0) -> Scene:
@@ -198,6 +206,7 @@ def network_inputs(refiner, scene: Scene, n: int, tm=None):
 
 # ------------------------------------------------------------------------------------------ stages
 
+
 class StageTimer:
     """tm(name, fn) runs fn between two device synchronisations and adds its wall time to tm.t[name]."""
 
@@ -252,9 +261,13 @@ def stage_timers(net: SCFlow, tm: StageTimer):
             return tm("pose_head", lambda: self.step(frame, it, T))
 
     correlation = net.correlation
-    patched = {"correlation": lambda *a: TimedCorr(tm("correlation", lambda: correlation(*a))),
-               "geometry": timed("geometry", net.geometry), "_upsample": timed("upsample", net._upsample),
-               "pose_flow": timed("pose_flow", net.pose_flow), "pose_step": TimedStep(net.pose_step)}
+    patched = {
+        "correlation": lambda *a: TimedCorr(tm("correlation", lambda: correlation(*a))),
+        "geometry": timed("geometry", net.geometry),
+        "_upsample": timed("upsample", net._upsample),
+        "pose_flow": timed("pose_flow", net.pose_flow),
+        "pose_step": TimedStep(net.pose_step),
+    }
     saved_step = net.pose_step
     try:
         for k, v in patched.items():
@@ -296,6 +309,7 @@ PER_ITERATION = ("lookup", "update", "upsample", "pose_head", "pose_flow")
 
 # ------------------------------------------------------------------------------------------ naive references
 
+
 def naive_correlation(f1: Tensor, f2: Tensor, levels: int, iters: int) -> list:
     """The unoptimised correlation: one matmul per sample, and the pyramid rebuilt every iteration."""
     B, C, h, w = f1.shape
@@ -319,9 +333,11 @@ def naive_lookup(pyramid: list, coords: Tensor, radius: int, max_pixels: int) ->
         for lvl, corr in enumerate(pyramid):
             Hl, Wl = corr.shape[-2:]
             scale = 2.0 / torch.tensor([Wl, Hl], device=coords.device, dtype=coords.dtype)
-            grid = (centre[p:p + 1] + 0.5) * (scale / 2 ** lvl) - 1.0 + win * scale
-            vals.append(F.grid_sample(corr[p:p + 1], grid, mode="bilinear", padding_mode="zeros",
-                                      align_corners=False).reshape(-1))
+            grid = (centre[p : p + 1] + 0.5) * (scale / 2**lvl) - 1.0 + win * scale
+            vals.append(
+                F.grid_sample(
+                    corr[p : p + 1], grid, mode="bilinear", padding_mode="zeros", align_corners=False
+                ).reshape(-1)
+            )
         rows.append(torch.cat(vals))
     return torch.stack(rows), n
-

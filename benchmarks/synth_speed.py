@@ -8,6 +8,7 @@ numbers are only comparable on an otherwise idle machine).
 
     python benchmarks/synth_speed.py [--images 200] [--width 640 --height 480] [--objects 3]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -83,39 +84,54 @@ def main(argv=None) -> int:
         k = args.objects
         synthesize(demo_models_dir(), tmp / "warm", "train", 2, 0, (k, k), args.width, args.height, progress=False)
         cpu0 = time.process_time()  # all threads of this process (GL rasteriser, PNG writers) together
-        s = synthesize(demo_models_dir(), tmp / "ds", "train", args.images, 0, (k, k), args.width, args.height, progress=False)
+        s = synthesize(
+            demo_models_dir(), tmp / "ds", "train", args.images, 0, (k, k), args.width, args.height, progress=False
+        )
         cpu_ms = 1000 * (time.process_time() - cpu0) / max(args.images, 1)
         size_mb = sum(p.stat().st_size for p in (tmp / "ds").rglob("*") if p.is_file()) / 1e6
         mem = in_memory_rate(min(args.images, 100), args.width, args.height, k)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     res = {
-        "benchmark": "synth_speed", "width": args.width, "height": args.height, "objects_per_image": k,
-        "images": args.images, "images_per_s": round(s.images_per_s, 2), "seconds": round(s.seconds, 2),
+        "benchmark": "synth_speed",
+        "width": args.width,
+        "height": args.height,
+        "objects_per_image": k,
+        "images": args.images,
+        "images_per_s": round(s.images_per_s, 2),
+        "seconds": round(s.seconds, 2),
         "disk_mb_per_image": round(size_mb / args.images, 3),
-        "in_memory_images_per_s": round(mem["images_per_s"], 2), "in_memory_ms_per_image": round(mem["ms_per_image"], 1),
-        "render_call_ms_per_image": round(mem["render_call_ms"], 1), "target_images_per_s": 20,
+        "in_memory_images_per_s": round(mem["images_per_s"], 2),
+        "in_memory_ms_per_image": round(mem["ms_per_image"], 1),
+        "render_call_ms_per_image": round(mem["render_call_ms"], 1),
+        "target_images_per_s": 20,
         "cpu_ms_per_image": round(cpu_ms, 1),
         "idle_bound_images_per_s": round(1000 * (os.cpu_count() or 1) / cpu_ms, 1),
-        "hardware": hw, "load_avg_1min_at_end": (load_average() or [float("nan")])[0],
+        "hardware": hw,
+        "load_avg_1min_at_end": (load_average() or [float("nan")])[0],
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "synth_speed.json").write_text(json.dumps(res, indent=2) + "\n")
     md = [
-        "# synth speed", "",
+        "# synth speed",
+        "",
         f"`python benchmarks/synth_speed.py --images {args.images}`: demo objects, {args.width}x{args.height}, "
-        f"{k} objects per image, GL renderer (EGL), PNG output.", "",
-        "| measure | value |", "|---|---|",
+        f"{k} objects per image, GL renderer (EGL), PNG output.",
+        "",
+        "| measure | value |",
+        "|---|---|",
         f"| images/s, full pipeline to disk | {res['images_per_s']} (target 20) |",
         f"| images/s, in memory (no PNG/disk) | {res['in_memory_images_per_s']} |",
         f"| ms per image in the batched render call | {res['render_call_ms_per_image']} |",
         f"| CPU time per image (all threads) | {res['cpu_ms_per_image']} ms |",
         f"| bound on an idle machine ({hw['cores']} cores / CPU time) | {res['idle_bound_images_per_s']} images/s |",
-        f"| disk per image | {res['disk_mb_per_image']} MB |", "",
+        f"| disk per image | {res['disk_mb_per_image']} MB |",
+        "",
         f"Hardware: {hw['cpu']}, {hw['cores']} cores; Python {hw['python']}, torch {hw['torch']}, "
         f"OpenCV {hw['opencv']}. Load average (1 min) {hw['load_avg_1min_at_start']:.2f} at start, "
-        f"{res['load_avg_1min_at_end']:.2f} at end (other processes share the CPU when it exceeds ~0.5).", "",
+        f"{res['load_avg_1min_at_end']:.2f} at end (other processes share the CPU when it exceeds ~0.5).",
+        "",
     ]
     (out / "synth_speed.md").write_text("\n".join(md))
     print(json.dumps({k2: v for k2, v in res.items() if k2 != "hardware"}, indent=1))

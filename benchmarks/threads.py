@@ -7,6 +7,7 @@ machine), then beside LOAD busy processes (each a one-thread float32 matmul loop
 
     python benchmarks/threads.py --out benchmarks/results --load 1
 """
+
 from __future__ import annotations
 
 import argparse
@@ -66,10 +67,11 @@ def main(argv=None) -> int:
     K, _ = sp.camera(scene, im)
     gts = sp.gt(scene, im)
     ids = [int(g.obj_id) for g in gts]
-    T = np.stack([np.block([[np.asarray(g.R), np.asarray(g.t).reshape(3, 1)], [np.zeros((1, 3)), np.ones((1, 1))]])
-                  for g in gts])
+    T = np.stack(
+        [np.block([[np.asarray(g.R), np.asarray(g.t).reshape(3, 1)], [np.zeros((1, 3)), np.ones((1, 1))]]) for g in gts]
+    )
     reps = -(-args.instances // len(ids))
-    ids, T = (ids * reps)[:args.instances], np.concatenate([T] * reps)[:args.instances]
+    ids, T = (ids * reps)[: args.instances], np.concatenate([T] * reps)[: args.instances]
     T = T.copy()
     T[:, :3, 3] += np.random.default_rng(0).normal(0, [5, 5, 20], (len(ids), 3))  # a detector's error
     refiner = Refiner.from_checkpoint(args.checkpoint, meshes=ds.models_dir, device="cpu")
@@ -95,11 +97,16 @@ def main(argv=None) -> int:
     torch.set_num_threads(cores)
     hw = describe()
     write_json_atomic(os.path.join(args.out, "threads.json"), {"hardware": hw, "args": vars(args), "rows": rows})
-    lines = [f"# Refinement speed per thread count, idle and loaded ({hw['cpu']}, {cores} cores, CPU only)", "",
-             f"Demo refiner, {args.instances} instances of one demo image per call, median of {args.repeats} calls "
-             f"after 2 warm-up calls, one process; `loaded` = {args.load} other busy one-thread process(es). "
-             "`python benchmarks/threads.py`.", "",
-             "| machine | busy cores seen | threads | ms/object |", "|---|---|---|---|"]
+    lines = [
+        f"# Refinement speed per thread count, idle and loaded ({hw['cpu']}, {cores} cores, CPU only)",
+        "",
+        f"Demo refiner, {args.instances} instances of one demo image per call, median of {args.repeats} calls "
+        f"after 2 warm-up calls, one process; `loaded` = {args.load} other busy one-thread process(es). "
+        "`python benchmarks/threads.py`.",
+        "",
+        "| machine | busy cores seen | threads | ms/object |",
+        "|---|---|---|---|",
+    ]
     lines += [f"| {r['phase']} | {r['busy_cores_seen']:.1f} | {r['label']} | {r['ms_per_object']:.1f} |" for r in rows]
     write_text_atomic(os.path.join(args.out, "threads.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -15,6 +15,7 @@ step time with one worker as max(data, the rest).
 
     python benchmarks/train_profile.py --data /work/data/demo_synth --presets tiny,cpu --out benchmarks/results
 """
+
 from __future__ import annotations
 
 import argparse
@@ -59,8 +60,16 @@ def build(data: str, preset: str, batch: int, iters: int | None, seed: int = 0, 
     return ds, objects, renderer, model, opt, mcfg, tc
 
 
-def profile(data: str, preset: str, batch: int, n: int, iters: int | None = None, threads: int = 2,
-            compile_update: bool = False, cache: bool = False) -> dict:
+def profile(
+    data: str,
+    preset: str,
+    batch: int,
+    n: int,
+    iters: int | None = None,
+    threads: int = 2,
+    compile_update: bool = False,
+    cache: bool = False,
+) -> dict:
     from torch.utils.data import default_collate
 
     from scflow.data import render_references
@@ -115,11 +124,26 @@ def profile(data: str, preset: str, batch: int, n: int, iters: int | None = None
     res["step"] = timed(step, n)
     r, f, fb, s = (res[x]["wall_s"] for x in ("render", "forward+render", "forward+render+backward", "step"))
     d = res["data"]["wall_s"]
-    split = {"data_s": d, "render_s": r, "forward_s": f - r, "backward_s": fb - f,
-             "optimiser_s": max(s - d - fb, 0.0), "step_s": s,
-             "crops_per_s": batch / s, "crops_per_s_with_worker": batch / max(d, s - d)}
-    return {"preset": preset, "batch": batch, "iters": mcfg.iters, "threads": threads,
-            "compile_update": compile_update, "cache": cache, "stages": res, "split": split}
+    split = {
+        "data_s": d,
+        "render_s": r,
+        "forward_s": f - r,
+        "backward_s": fb - f,
+        "optimiser_s": max(s - d - fb, 0.0),
+        "step_s": s,
+        "crops_per_s": batch / s,
+        "crops_per_s_with_worker": batch / max(d, s - d),
+    }
+    return {
+        "preset": preset,
+        "batch": batch,
+        "iters": mcfg.iters,
+        "threads": threads,
+        "compile_update": compile_update,
+        "cache": cache,
+        "stages": res,
+        "split": split,
+    }
 
 
 def main(argv=None) -> int:
@@ -155,24 +179,34 @@ def main(argv=None) -> int:
             r["variant"] = v
             rows.append(r)
             s = r["split"]
-            print(f"{preset} {v}: {s['crops_per_s']:.1f} crops/s (data {s['data_s']*1e3:.0f} ms, render "
-                  f"{s['render_s']*1e3:.0f}, fwd {s['forward_s']*1e3:.0f}, bwd {s['backward_s']*1e3:.0f}, opt "
-                  f"{s['optimiser_s']*1e3:.0f}; with a worker {s['crops_per_s_with_worker']:.1f})", flush=True)
+            print(
+                f"{preset} {v}: {s['crops_per_s']:.1f} crops/s (data {s['data_s'] * 1e3:.0f} ms, render "
+                f"{s['render_s'] * 1e3:.0f}, fwd {s['forward_s'] * 1e3:.0f}, bwd {s['backward_s'] * 1e3:.0f}, opt "
+                f"{s['optimiser_s'] * 1e3:.0f}; with a worker {s['crops_per_s_with_worker']:.1f})",
+                flush=True,
+            )
     out = Path(args.out)
     hw = describe()
     write_json_atomic(out / f"{args.name}.json", {"hardware": hw, "rows": rows})
-    lines = [f"# One training step, per stage ({hw['cpu']}, {hw['cpu_count']} cores, torch {hw['torch']}, CPU only)",
-             "", f"Medians over steps after warm-up, one process, GL renderer, --workers 0, {args.threads} torch "
-             "thread(s) unless the variant says otherwise. `with a worker` = "
-             "batch / max(data, rest): the step rate when a DataLoader worker prepares the next batch.", "",
-             "| preset | variant | batch | iters | data ms | render ms | forward ms | backward ms | optimiser ms "
-             "| step ms | crops/s | crops/s with a worker |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# One training step, per stage ({hw['cpu']}, {hw['cpu_count']} cores, torch {hw['torch']}, CPU only)",
+        "",
+        f"Medians over steps after warm-up, one process, GL renderer, --workers 0, {args.threads} torch "
+        "thread(s) unless the variant says otherwise. `with a worker` = "
+        "batch / max(data, rest): the step rate when a DataLoader worker prepares the next batch.",
+        "",
+        "| preset | variant | batch | iters | data ms | render ms | forward ms | backward ms | optimiser ms "
+        "| step ms | crops/s | crops/s with a worker |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         s = r["split"]
-        lines.append(f"| {r['preset']} | {r['variant']} | {r['batch']} | {r['iters']} | {s['data_s']*1e3:.0f} | "
-                     f"{s['render_s']*1e3:.0f} | {s['forward_s']*1e3:.0f} | {s['backward_s']*1e3:.0f} | "
-                     f"{s['optimiser_s']*1e3:.0f} | {s['step_s']*1e3:.0f} | {s['crops_per_s']:.1f} | "
-                     f"{s['crops_per_s_with_worker']:.1f} |")
+        lines.append(
+            f"| {r['preset']} | {r['variant']} | {r['batch']} | {r['iters']} | {s['data_s'] * 1e3:.0f} | "
+            f"{s['render_s'] * 1e3:.0f} | {s['forward_s'] * 1e3:.0f} | {s['backward_s'] * 1e3:.0f} | "
+            f"{s['optimiser_s'] * 1e3:.0f} | {s['step_s'] * 1e3:.0f} | {s['crops_per_s']:.1f} | "
+            f"{s['crops_per_s_with_worker']:.1f} |"
+        )
     write_text_atomic(out / f"{args.name}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

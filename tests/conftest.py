@@ -1,4 +1,5 @@
 """Fixtures shared by several test files."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,10 +20,16 @@ def write_block_models(d: Path) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     tm = trimesh.creation.box(extents=(90.0, 60.0, 36.0)).subdivide().subdivide()
     v = np.asarray(tm.vertices, np.float32)
-    c = np.stack([0.5 + 0.5 * np.sin(v[:, 0] / 9.0), 0.5 + 0.5 * np.cos(v[:, 1] / 7.0),
-                  np.clip((v[:, 2] + 18) / 36, 0, 1)], 1).astype(np.float32)
-    mesh = Mesh(vertices=v, faces=np.asarray(tm.faces, np.int64), normals=np.asarray(tm.vertex_normals, np.float32),
-                colors=c, name="block")
+    c = np.stack(
+        [0.5 + 0.5 * np.sin(v[:, 0] / 9.0), 0.5 + 0.5 * np.cos(v[:, 1] / 7.0), np.clip((v[:, 2] + 18) / 36, 0, 1)], 1
+    ).astype(np.float32)
+    mesh = Mesh(
+        vertices=v,
+        faces=np.asarray(tm.faces, np.int64),
+        normals=np.asarray(tm.vertex_normals, np.float32),
+        colors=c,
+        name="block",
+    )
     save_ply(mesh, d / "obj_000001.ply")
     save_models_info(d / "models_info.json", {1: compute_model_info(mesh)})
     return d

@@ -66,6 +66,7 @@ Every kind of bad input below must give a one-line typed error (scflow.errors.*)
 59  numeric CLI options out of range (--iters 0, ...)        scflow refine / demo CLI          exit 2, names option
 60  object in the CSV that is not in the models              scflow eval CLI                   exit 2, file:line
 """
+
 from __future__ import annotations
 
 import json
@@ -86,8 +87,15 @@ from scflow.bop.dataset import BopDataset
 from scflow.bop.jsonio import load_json, save_json
 from scflow.bop.models import ModelInfo, load_models_info, save_models_info
 from scflow.bop.results import PoseEstimate, parse_results_lines, read_results_csv, write_results_csv
-from scflow.bop.scene import (load_scene_camera, load_scene_gt, load_test_targets, save_scene_camera,
-                              save_scene_gt, save_scene_gt_info, validate_camera)
+from scflow.bop.scene import (
+    load_scene_camera,
+    load_scene_gt,
+    load_test_targets,
+    save_scene_camera,
+    save_scene_gt,
+    save_scene_gt_info,
+    validate_camera,
+)
 from scflow.errors import BopFormatError, CheckpointError, InputError, MeshError, ScflowError
 from scflow.mesh import Mesh, load_mesh, save_ply, vertex_normals
 
@@ -100,11 +108,27 @@ FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthChe
 
 # ---------------------------------------------------------------------------------------------- helpers
 
+
 def box_arrays(size=(40.0, 30.0, 20.0)):
     sx, sy, sz = (s / 2 for s in size)
     V = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)], np.float32)
-    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int64)
+    F = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ],
+        np.int64,
+    )
     return V, F
 
 
@@ -115,9 +139,17 @@ def box_mesh(scale=1.0):
 
 
 def ascii_ply(V, F, extra_face_rows=None):
-    lines = ["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x", "property float y",
-             "property float z", f"element face {len(F) if extra_face_rows is None else len(extra_face_rows)}",
-             "property list uchar int vertex_indices", "end_header"]
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(V)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        f"element face {len(F) if extra_face_rows is None else len(extra_face_rows)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     lines += [" ".join(str(float(x)) for x in v) for v in V]
     lines += extra_face_rows if extra_face_rows is not None else [f"3 {a} {b} {c}" for a, b, c in F]
     return "\n".join(lines) + "\n"
@@ -127,9 +159,14 @@ def make_dataset(root: Path, camera_json=True) -> Path:
     """A one-image BOP dataset: models/ (a 40x30x20 mm box), test/000000/{rgb,depth,scene_*.json}."""
     save_ply(box_mesh(), root / "models" / "obj_000001.ply")
     V, _ = box_arrays()
-    save_models_info(root / "models" / "models_info.json",
-                     {1: ModelInfo(float(np.linalg.norm([40, 30, 20])), V.min(0).astype(float),
-                                   (V.max(0) - V.min(0)).astype(float))})
+    save_models_info(
+        root / "models" / "models_info.json",
+        {
+            1: ModelInfo(
+                float(np.linalg.norm([40, 30, 20])), V.min(0).astype(float), (V.max(0) - V.min(0)).astype(float)
+            )
+        },
+    )
     scene = root / "test" / "000000"
     save_scene_camera(scene / "scene_camera.json", {0: {"cam_K": K, "depth_scale": 1.0}})
     save_scene_gt(scene / "scene_gt.json", {0: [{"obj_id": 1, "cam_R_m2c": R0, "cam_t_m2c": T0}]})
@@ -137,14 +174,18 @@ def make_dataset(root: Path, camera_json=True) -> Path:
     IMG.write_rgb(scene / "rgb" / "000000.png", np.random.default_rng(0).integers(0, 256, (H, W, 3), np.uint8))
     IMG.write_depth(scene / "depth" / "000000.png", np.full((H, W), 500.0))
     if camera_json:
-        save_json(root / "camera.json", {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1.0, "fx": K[0, 0],
-                                         "fy": K[1, 1], "height": H, "width": W})
+        save_json(
+            root / "camera.json",
+            {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1.0, "fx": K[0, 0], "fy": K[1, 1], "height": H, "width": W},
+        )
     return root
 
 
 def est_line(scene=0, im=0, obj=1, score=1.0, R=R0, t=T0, time=0.5) -> str:
-    return (f"{scene},{im},{obj},{score},{' '.join(str(float(x)) for x in np.ravel(R))},"
-            f"{' '.join(str(float(x)) for x in np.ravel(t))},{time}")
+    return (
+        f"{scene},{im},{obj},{score},{' '.join(str(float(x)) for x in np.ravel(R))},"
+        f"{' '.join(str(float(x)) for x in np.ravel(t))},{time}"
+    )
 
 
 def write_csv(path: Path, rows) -> Path:
@@ -189,11 +230,13 @@ def raises_naming(exc, fn, *needles):
 
 # ---------------------------------------------------------------------------------------------- baseline
 
+
 def test_baseline_dataset_evaluates_cleanly(ds, tmp_path, capsys):
     """The good dataset works, so every failure below is caused by the one bad thing in it."""
     res = write_csv(tmp_path / "r.csv", [est_line()])
-    code, out, err = run_cli(["eval", ds, "--results", res, "--out", tmp_path / "rep.json", "--vsd", "off",
-                              "--quiet"], capsys)
+    code, out, err = run_cli(
+        ["eval", ds, "--results", res, "--out", tmp_path / "rep.json", "--vsd", "off", "--quiet"], capsys
+    )
     assert code == 0, err
     rep = json.loads((tmp_path / "rep.json").read_text())
     assert rep["overall"]["add_0.1d"] == pytest.approx(1.0)
@@ -201,39 +244,45 @@ def test_baseline_dataset_evaluates_cleanly(ds, tmp_path, capsys):
 
 # ---------------------------------------------------------------------------------------------- 1-4 paths
 
-def test_01_missing_dataset_folder(tmp_path, capsys):
+
+def test_eval_and_refine_reject_a_missing_dataset_folder(tmp_path, capsys):
     res = write_csv(tmp_path / "r.csv", [est_line()])
     cli_error(["eval", tmp_path / "nope", "--results", res, "--out", tmp_path / "o.json"], capsys, "nope", "not found")
     cli_error(["refine", tmp_path / "nope", "--init", res, "--out", tmp_path / "o.csv"], capsys, "nope")
 
 
-def test_02_missing_results_and_init(ds, tmp_path, capsys):
+def test_eval_and_refine_reject_a_missing_csv_and_write_no_output(ds, tmp_path, capsys):
     cli_error(["eval", ds, "--results", tmp_path / "none.csv", "--out", tmp_path / "o.json"], capsys, "none.csv")
     cli_error(["refine", ds, "--init", tmp_path / "none.csv", "--out", tmp_path / "o.csv"], capsys, "none.csv")
     assert not (tmp_path / "o.json").exists() and not (tmp_path / "o.csv").exists()
 
 
-def test_03_unreadable_results(tmp_path):
+def test_read_results_csv_rejects_a_folder_or_a_non_utf8_file(tmp_path):
     (tmp_path / "dir.csv").mkdir()
     raises_naming(BopFormatError, lambda: read_results_csv(tmp_path / "dir.csv"), "dir.csv")
     (tmp_path / "bin.csv").write_bytes(b"\xff\xfe\x00garbage\x80\x81")
     raises_naming(BopFormatError, lambda: read_results_csv(tmp_path / "bin.csv"), "bin.csv")
 
 
-def test_04_missing_mesh_cli(tmp_path, capsys):
+def test_models_import_rejects_a_missing_mesh_file(tmp_path, capsys):
     cli_error(["models", "import", tmp_path / "ghost.ply", "--out", tmp_path / "models"], capsys, "ghost.ply")
     assert not (tmp_path / "models" / "models_info.json").exists()
 
 
 # ---------------------------------------------------------------------------------------------- 5-13 JSON
 
-_CAM_TEXT = json.dumps({"0": {"cam_K": K.reshape(9).tolist(), "depth_scale": 1.0},
-                        "1": {"cam_K": K.reshape(9).tolist(), "depth_scale": 0.1}}, indent=1)
+_CAM_TEXT = json.dumps(
+    {
+        "0": {"cam_K": K.reshape(9).tolist(), "depth_scale": 1.0},
+        "1": {"cam_K": K.reshape(9).tolist(), "depth_scale": 0.1},
+    },
+    indent=1,
+)
 
 
 @FAST
 @given(cut=st.integers(0, len(_CAM_TEXT.rstrip()) - 1))
-def test_05_truncated_json_any_offset(cut):
+def test_load_scene_camera_rejects_json_truncated_at_any_offset(cut):
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "scene_camera.json"
         p.write_text(_CAM_TEXT[:cut])
@@ -243,7 +292,7 @@ def test_05_truncated_json_any_offset(cut):
 
 @FAST
 @given(pos=st.integers(0, len(_CAM_TEXT) - 1), byte=st.integers(0, 255))
-def test_06_json_random_corruption(pos, byte):
+def test_load_scene_camera_byte_corruption_errors_or_yields_valid_cameras(pos, byte):
     data = bytearray(_CAM_TEXT.encode())
     data[pos] = byte
     with tempfile.TemporaryDirectory() as d:
@@ -260,7 +309,7 @@ def test_06_json_random_corruption(pos, byte):
             assert cam["depth_scale"] is None or cam["depth_scale"] > 0
 
 
-def test_07_json_wrong_top_level(tmp_path):
+def test_load_scene_gt_rejects_json_not_keyed_by_image_id(tmp_path):
     p = tmp_path / "scene_gt.json"
     p.write_text("[1, 2, 3]")
     raises_naming(BopFormatError, lambda: load_scene_gt(p), "scene_gt.json", "keyed by image id")
@@ -274,7 +323,7 @@ def _gt(**e):
     return {k: v for k, v in d.items() if v is not None}
 
 
-def test_08_to_10_scene_gt_fields(tmp_path):
+def test_load_scene_gt_rejects_missing_obj_id_bad_rotation_or_bad_t(tmp_path):
     p = tmp_path / "scene_gt.json"
     p.write_text(json.dumps({"3": [_gt(), _gt(obj_id=None)]}))
     raises_naming(BopFormatError, lambda: load_scene_gt(p), "scene_gt.json", "im 3 gt 1", "obj_id")
@@ -284,7 +333,7 @@ def test_08_to_10_scene_gt_fields(tmp_path):
     raises_naming(BopFormatError, lambda: load_scene_gt(p), "im 3 gt 0", "cam_t_m2c")
 
 
-def test_11_models_info_bad_diameter(tmp_path):
+def test_load_models_info_rejects_a_negative_or_missing_diameter(tmp_path):
     p = tmp_path / "models_info.json"
     p.write_text('{"4": {"diameter": -3}}')
     raises_naming(BopFormatError, lambda: load_models_info(p), "models_info.json", "obj 4", "diameter")
@@ -292,7 +341,7 @@ def test_11_models_info_bad_diameter(tmp_path):
     raises_naming(BopFormatError, lambda: load_models_info(p), "obj 4", "diameter")
 
 
-def test_12_test_targets(tmp_path):
+def test_load_test_targets_rejects_a_non_list_or_negative_inst_count(tmp_path):
     p = tmp_path / "test_targets_bop19.json"
     p.write_text('{"a": 1}')
     raises_naming(BopFormatError, lambda: load_test_targets(p), "test_targets_bop19.json", "list")
@@ -300,7 +349,7 @@ def test_12_test_targets(tmp_path):
     raises_naming(BopFormatError, lambda: load_test_targets(p), "target 0", "inst_count")
 
 
-def test_13_json_not_utf8(tmp_path):
+def test_load_json_rejects_a_file_that_is_not_utf8(tmp_path):
     p = tmp_path / "scene_gt.json"
     p.write_bytes(b'{"0": [\xff\xfe]}')
     raises_naming(BopFormatError, lambda: load_json(p), "scene_gt.json", "cannot read")
@@ -308,33 +357,37 @@ def test_13_json_not_utf8(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- 14-25 CSV
 
-def test_14_wrong_field_count_cli(ds, tmp_path, capsys):
+
+def test_eval_rejects_a_csv_row_with_the_wrong_field_count(ds, tmp_path, capsys):
     res = write_csv(tmp_path / "r.csv", [est_line(), "0,0,1,1.0,1 0 0 0 1 0 0 0 1,0 0 500"])
     cli_error(["eval", ds, "--results", res, "--out", tmp_path / "o.json"], capsys, "r.csv:3", "7", "got 6")
     assert not (tmp_path / "o.json").exists()
 
 
-@pytest.mark.parametrize("rows, needles", [
-    ([est_line(score="high")], ["x.csv:1", "score"]),                                   # 15
-    (["a" + est_line()], ["x.csv:1", "scene_id"]),                                       # 15
-    ([est_line(t=[0, float("nan"), 500])], ["x.csv:1", "t", "NaN"]),                      # 16
-    ([est_line(R=[1, 0, 0, 0, 1, 0, 0, 0, float("inf")])], ["x.csv:1", "R", "infinite"]),  # 17
-    ([est_line(R=np.diag([1.0, 1.0, -1.0]))], ["x.csv:1", "determinant"]),             # 19
-    ([est_line(), est_line(obj=2), est_line()], ["x.csv:3", "duplicate of line 1"]),     # 21
-    ([est_line(time=0.5), est_line(obj=2, time=0.7)], ["x.csv:2", "time", "line 1"]),    # 22
-    ([est_line(im=-1)], ["x.csv:1", "im_id", "negative"]),                              # 23
-])
-def test_15_to_23_csv_rows(rows, needles):
+@pytest.mark.parametrize(
+    "rows, needles",
+    [
+        ([est_line(score="high")], ["x.csv:1", "score"]),  # 15
+        (["a" + est_line()], ["x.csv:1", "scene_id"]),  # 15
+        ([est_line(t=[0, float("nan"), 500])], ["x.csv:1", "t", "NaN"]),  # 16
+        ([est_line(R=[1, 0, 0, 0, 1, 0, 0, 0, float("inf")])], ["x.csv:1", "R", "infinite"]),  # 17
+        ([est_line(R=np.diag([1.0, 1.0, -1.0]))], ["x.csv:1", "determinant"]),  # 19
+        ([est_line(), est_line(obj=2), est_line()], ["x.csv:3", "duplicate of line 1"]),  # 21
+        ([est_line(time=0.5), est_line(obj=2, time=0.7)], ["x.csv:2", "time", "line 1"]),  # 22
+        ([est_line(im=-1)], ["x.csv:1", "im_id", "negative"]),  # 23
+    ],
+)
+def test_parse_results_lines_rejects_a_bad_row_naming_file_line_and_field(rows, needles):
     raises_naming(BopFormatError, lambda: parse_results_lines(rows, "x.csv"), *needles)
 
 
-def test_18_non_orthonormal_R_cli(ds, tmp_path, capsys):
+def test_eval_rejects_a_non_orthonormal_rotation_in_the_csv(ds, tmp_path, capsys):
     R = np.array([[1.0, 0.1, 0], [0, 1, 0], [0, 0, 1]])
     res = write_csv(tmp_path / "r.csv", [est_line(R=R)])
     cli_error(["eval", ds, "--results", res, "--out", tmp_path / "o.json"], capsys, "r.csv:2", "orthonormal")
 
 
-def test_20_metres_cli(ds, tmp_path, capsys):
+def test_eval_and_refine_reject_translations_that_look_like_metres(ds, tmp_path, capsys):
     res = write_csv(tmp_path / "r.csv", [est_line(t=[0.01, 0.0, 0.5])])
     cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv"], capsys, "r.csv", "metres")
     cli_error(["eval", ds, "--results", res, "--out", tmp_path / "o.json"], capsys, "r.csv", "metres")
@@ -345,9 +398,10 @@ _CSV_ALPHABET = st.sampled_from(list("0123456789 ,.-+eEnaifNI\t") + ["1e308", "n
 
 
 @FAST
-@given(lines=st.lists(st.lists(_CSV_ALPHABET, max_size=40).map("".join), min_size=1, max_size=4),
-       keep_good=st.booleans())
-def test_24_random_garbage_lines(lines, keep_good):
+@given(
+    lines=st.lists(st.lists(_CSV_ALPHABET, max_size=40).map("".join), min_size=1, max_size=4), keep_good=st.booleans()
+)
+def test_parse_results_lines_on_garbage_errors_or_yields_valid_poses(lines, keep_good):
     rows = ([est_line()] if keep_good else []) + lines
     try:
         ests = parse_results_lines(rows, "g.csv")
@@ -359,14 +413,13 @@ def test_24_random_garbage_lines(lines, keep_good):
         assert np.abs(e.R @ e.R.T - np.eye(3)).max() < 1e-3 and abs(np.linalg.det(e.R) - 1) < 1e-2
 
 
-_GOOD_ROWS = [est_line(im=i, obj=o, t=[10.0 * i, -5.0 * o, 400.0 + i], time=0.25 + i)
-              for i in range(2) for o in (1, 2)]
+_GOOD_ROWS = [est_line(im=i, obj=o, t=[10.0 * i, -5.0 * o, 400.0 + i], time=0.25 + i) for i in range(2) for o in (1, 2)]
 _GOOD_TEXT = "scene_id,im_id,obj_id,score,R,t,time\n" + "\n".join(_GOOD_ROWS) + "\n"
 
 
 @FAST
 @given(cut=st.integers(0, len(_GOOD_TEXT) - 1))
-def test_25_truncated_csv_any_offset(cut):
+def test_read_results_csv_truncated_anywhere_errors_or_gives_exact_prefix(cut):
     """A truncated CSV is refused, or is a prefix whose rows equal the original's. Only a cut inside
     the last field (time, seconds) can change a value, and never a pose."""
     full = parse_results_lines(_GOOD_TEXT.splitlines(), "full")
@@ -388,6 +441,7 @@ def test_25_truncated_csv_any_offset(cut):
 
 # ---------------------------------------------------------------------------------------------- 26-36 meshes
 
+
 @pytest.fixture(scope="module")
 def ply_bytes(tmp_path_factory):
     p = tmp_path_factory.mktemp("ply") / "box.ply"
@@ -397,7 +451,7 @@ def ply_bytes(tmp_path_factory):
 
 @FAST
 @given(frac=st.floats(0.0, 0.999))
-def test_26_truncated_ply_any_offset(ply_bytes, frac):
+def test_load_mesh_rejects_a_ply_truncated_at_any_offset(ply_bytes, frac):
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "cut.ply"
         p.write_bytes(ply_bytes[: int(frac * len(ply_bytes))])
@@ -405,10 +459,16 @@ def test_26_truncated_ply_any_offset(ply_bytes, frac):
 
 
 @pytest.mark.parametrize("kind", ["no_faces", "quads", "nan", "degenerate", "index", "ascii_garbage"])
-def test_27_to_35_bad_ply(tmp_path, kind):
+def test_load_mesh_rejects_a_malformed_ply_naming_the_problem(tmp_path, kind):
     V, F = box_arrays()
-    needles = {"no_faces": "no faces", "quads": "triangle", "nan": "NaN", "degenerate": "zero area",
-               "index": "out of range", "ascii_garbage": "bad number"}[kind]
+    needles = {
+        "no_faces": "no faces",
+        "quads": "triangle",
+        "nan": "NaN",
+        "degenerate": "zero area",
+        "index": "out of range",
+        "ascii_garbage": "bad number",
+    }[kind]
     if kind == "no_faces":
         text = ascii_ply(V, F[:0])
     elif kind == "quads":
@@ -428,21 +488,28 @@ def test_27_to_35_bad_ply(tmp_path, kind):
     raises_naming(MeshError, lambda: load_mesh(p), f"{kind}.ply", needles)
 
 
-def test_31_metre_mesh_cli(tmp_path, capsys):
+def test_models_import_rejects_a_metre_mesh_and_accepts_it_with_scale(tmp_path, capsys):
     save_ply(box_mesh(scale=0.001), tmp_path / "m.ply")
-    cli_error(["models", "import", tmp_path / "m.ply", "--out", tmp_path / "models"], capsys, "m.ply", "metres",
-              "--scale 1000")
+    cli_error(
+        ["models", "import", tmp_path / "m.ply", "--out", tmp_path / "models"],
+        capsys,
+        "m.ply",
+        "metres",
+        "--scale 1000",
+    )
     assert not (tmp_path / "models").exists()
-    code, _, err = run_cli(["models", "import", tmp_path / "m.ply", "--out", tmp_path / "models", "--scale", "1000"],
-                           capsys)
+    code, _, err = run_cli(
+        ["models", "import", tmp_path / "m.ply", "--out", tmp_path / "models", "--scale", "1000"], capsys
+    )
     assert code == 0, err
-    assert load_mesh(tmp_path / "models" / "obj_000001.ply").diameter == pytest.approx(np.linalg.norm([40, 30, 20]),
-                                                                                       rel=1e-5)
+    assert load_mesh(tmp_path / "models" / "obj_000001.ply").diameter == pytest.approx(
+        np.linalg.norm([40, 30, 20]), rel=1e-5
+    )
 
 
 @FAST
 @given(data=st.binary(min_size=0, max_size=200))
-def test_32_random_bytes_are_not_a_mesh(data):
+def test_load_mesh_rejects_random_bytes_as_ply_or_obj(data):
     with tempfile.TemporaryDirectory() as d:
         for name in ("junk.ply", "junk.obj"):
             p = Path(d) / name
@@ -450,7 +517,7 @@ def test_32_random_bytes_are_not_a_mesh(data):
             raises_naming(MeshError, lambda: load_mesh(p), name)
 
 
-def test_33_obj_without_faces(tmp_path):
+def test_load_mesh_rejects_an_obj_without_valid_faces(tmp_path):
     p = tmp_path / "pts.obj"
     p.write_text("v 0 0 0\nv 10 0 0\nv 0 10 0\n")
     raises_naming(MeshError, lambda: load_mesh(p), "pts.obj")
@@ -458,16 +525,30 @@ def test_33_obj_without_faces(tmp_path):
     raises_naming(MeshError, lambda: load_mesh(p), "pts.obj")
 
 
-def test_36_texture_path_cannot_escape(tmp_path):
+def test_load_mesh_rejects_a_texture_path_outside_the_model_folder(tmp_path):
     """`comment TextureFile ../secret.png` must not make scflow read a file outside the model folder."""
     from PIL import Image
 
     Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(tmp_path / "secret.png")
     V, F = box_arrays()
-    lines = ["ply", "format ascii 1.0", "comment TextureFile ../secret.png", f"element vertex {len(V)}",
-             "property float x", "property float y", "property float z", "property float texture_u",
-             "property float texture_v", f"element face {len(F)}", "property list uchar int vertex_indices",
-             "end_header"] + [f"{x} {y} {z} 0.5 0.5" for x, y, z in V] + [f"3 {a} {b} {c}" for a, b, c in F]
+    lines = (
+        [
+            "ply",
+            "format ascii 1.0",
+            "comment TextureFile ../secret.png",
+            f"element vertex {len(V)}",
+            "property float x",
+            "property float y",
+            "property float z",
+            "property float texture_u",
+            "property float texture_v",
+            f"element face {len(F)}",
+            "property list uchar int vertex_indices",
+            "end_header",
+        ]
+        + [f"{x} {y} {z} 0.5 0.5" for x, y, z in V]
+        + [f"3 {a} {b} {c}" for a, b, c in F]
+    )
     (tmp_path / "models").mkdir()
     p = tmp_path / "models" / "obj_000001.ply"
     p.write_text("\n".join(lines) + "\n")
@@ -478,6 +559,7 @@ def test_36_texture_path_cannot_escape(tmp_path):
 
 # ---------------------------------------------------------------------------------------------- 37-45 images, K
 
+
 @pytest.fixture(scope="module")
 def png_bytes(tmp_path_factory):
     p = tmp_path_factory.mktemp("png") / "a.png"
@@ -487,32 +569,32 @@ def png_bytes(tmp_path_factory):
 
 @FAST
 @given(frac=st.floats(0.0, 0.98))
-def test_37_truncated_png(png_bytes, frac):
+def test_read_rgb_rejects_a_truncated_png(png_bytes, frac):
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "cut.png"
         p.write_bytes(png_bytes[: int(frac * len(png_bytes))])
         raises_naming(BopFormatError, lambda: IMG.read_rgb(p), "cut.png")
 
 
-def test_38_random_bytes_png_in_split(ds):
+def test_split_rgb_rejects_a_png_of_random_bytes(ds):
     p = ds / "test" / "000000" / "rgb" / "000000.png"
     p.write_bytes(os.urandom(300))
     raises_naming(BopFormatError, lambda: BopDataset(ds).split("test").rgb(0, 0), "000000.png", "decode")
 
 
-def test_39_rgb_wrong_size(ds):
+def test_split_rgb_rejects_an_image_of_the_wrong_size_for_camera_json(ds):
     p = ds / "test" / "000000" / "rgb" / "000000.png"
     IMG.write_rgb(p, np.zeros((H // 2, W // 2, 3), np.uint8))
     raises_naming(BopFormatError, lambda: BopDataset(ds).split("test").rgb(0, 0), "000000.png", f"{W}x{H}")
 
 
-def test_39b_rgb_wrong_size_for_K_without_camera_json(tmp_path):
+def test_split_rgb_rejects_wrong_size_for_intrinsics_without_camera_json(tmp_path):
     ds = make_dataset(tmp_path / "ds", camera_json=False)
     IMG.write_rgb(ds / "test" / "000000" / "rgb" / "000000.png", np.zeros((60, 80, 3), np.uint8))
     raises_naming(BopFormatError, lambda: BopDataset(ds).split("test").rgb(0, 0), "cam_K", "80x60", "does not match")
 
 
-def test_40_two_channel_rgb_is_gray(tmp_path):
+def test_read_rgb_reads_a_gray_alpha_png_as_gray_in_three_channels(tmp_path):
     """Documented pass-through: gray(+alpha) images are read as gray repeated to 3 channels."""
     from PIL import Image
 
@@ -522,7 +604,7 @@ def test_40_two_channel_rgb_is_gray(tmp_path):
     assert rgb.shape == (H, W, 3) and np.array_equal(rgb[..., 0], g) and np.array_equal(rgb[..., 2], g)
 
 
-def test_41_depth_with_three_channels_or_8_bits(ds):
+def test_split_depth_rejects_3_channel_8_bit_or_wrongly_sized_depth(ds):
     sp = BopDataset(ds).split("test")
     assert sp.depth(0, 0)[5, 5] == 500.0
     p = ds / "test" / "000000" / "depth" / "000000.png"
@@ -540,19 +622,23 @@ def _write_cam(ds, entry):
     return p
 
 
-@pytest.mark.parametrize("Kbad, needle", [
-    ([200, 0, 79.5, 0, 200, 59.5, 0, 0, 0], "cam_K"),      # singular: last row zero
-    ([200, 0, 79.5, 0, 0, 59.5, 0, 0, 1], "focal"),          # fy = 0
-    ([200, 0, 79.5, 200, 200, 59.5, 0, 0, 1], "cam_K"),     # not upper-triangular
-])
-def test_42_singular_K(ds, Kbad, needle):
+@pytest.mark.parametrize(
+    "Kbad, needle",
+    [
+        ([200, 0, 79.5, 0, 200, 59.5, 0, 0, 0], "cam_K"),  # singular: last row zero
+        ([200, 0, 79.5, 0, 0, 59.5, 0, 0, 1], "focal"),  # fy = 0
+        ([200, 0, 79.5, 200, 200, 59.5, 0, 0, 1], "cam_K"),  # not upper-triangular
+    ],
+)
+def test_load_scene_camera_rejects_singular_or_malformed_intrinsics(ds, Kbad, needle):
     p = _write_cam(ds, {"cam_K": Kbad, "depth_scale": 1.0})
     raises_naming(BopFormatError, lambda: load_scene_camera(p), "scene_camera.json", "im 0", needle)
 
 
-def test_43_K_does_not_match_image(ds):
-    raises_naming(BopFormatError, lambda: validate_camera(K, 100, 50, "cam.json: im 0"), "cam.json: im 0", "cam_K",
-                  "100x50")
+def test_validate_camera_rejects_intrinsics_that_do_not_match_the_image(ds):
+    raises_naming(
+        BopFormatError, lambda: validate_camera(K, 100, 50, "cam.json: im 0"), "cam.json: im 0", "cam_K", "100x50"
+    )
     validate_camera(K, W, H, "ok")  # the good camera passes
     for w, h in ((W // 2, H // 2), (W // 4, H // 4)):  # K of an image 2x / 4x this size
         raises_naming(BopFormatError, lambda: validate_camera(K, w, h, "c"), f"{w}x{h}", "does not match")
@@ -566,10 +652,12 @@ def test_43_K_does_not_match_image(ds):
         bad[0, 2], bad[1, 2] = cx, cy
         raises_naming(BopFormatError, lambda: validate_camera(bad, W, H, "c"), "cam_K", "principal point")
     _write_cam(ds, {"cam_K": [200, 0, 325.0, 0, 200, 250.0, 0, 0, 1], "depth_scale": 1.0})
-    raises_naming(BopFormatError, lambda: BopDataset(ds).split("test").rgb(0, 0), "scene_camera.json", "principal point")
+    raises_naming(
+        BopFormatError, lambda: BopDataset(ds).split("test").rgb(0, 0), "scene_camera.json", "principal point"
+    )
 
 
-def test_44_depth_scale_missing(ds):
+def test_split_depth_rejects_missing_depth_scale_and_eval_turns_off_vsd(ds):
     _write_cam(ds, {"cam_K": K.reshape(9).tolist()})
     sp = BopDataset(ds).split("test")
     Kr, scale = sp.camera(0, 0)  # RGB-only use (refinement) still works
@@ -585,27 +673,36 @@ def test_44_depth_scale_missing(ds):
 
 
 @pytest.mark.parametrize("value", [0.0, -1.0, "x"])
-def test_45_depth_scale_bad(ds, value):
+def test_load_scene_camera_rejects_non_positive_or_non_numeric_depth_scale(ds, value):
     p = _write_cam(ds, {"cam_K": K.reshape(9).tolist(), "depth_scale": value})
     raises_naming(BopFormatError, lambda: load_scene_camera(p), "scene_camera.json", "depth_scale")
 
 
 # ---------------------------------------------------------------------------------------------- 46-49 layout
 
-def test_46_empty_split(ds, tmp_path, capsys):
+
+def test_eval_and_refine_reject_an_empty_split(ds, tmp_path, capsys):
     (ds / "empty").mkdir()
     (ds / "empty" / "000000").mkdir()  # a scene folder with nothing in it
     res = write_csv(tmp_path / "r.csv", [est_line()])
     cli_error(["eval", ds, "--split", "empty", "--results", res, "--out", tmp_path / "o.json"], capsys, "empty")
     (ds / "empty" / "000000").rmdir()
-    cli_error(["eval", ds, "--split", "empty", "--results", res, "--out", tmp_path / "o.json"], capsys, "empty",
-              "no scene folders")
-    cli_error(["refine", ds, "--split", "empty", "--init", res, "--out", tmp_path / "o.csv"], capsys, "empty",
-              "no scene folders")
+    cli_error(
+        ["eval", ds, "--split", "empty", "--results", res, "--out", tmp_path / "o.json"],
+        capsys,
+        "empty",
+        "no scene folders",
+    )
+    cli_error(
+        ["refine", ds, "--split", "empty", "--init", res, "--out", tmp_path / "o.csv"],
+        capsys,
+        "empty",
+        "no scene folders",
+    )
     assert not (tmp_path / "o.json").exists()
 
 
-def test_47_split_escaping_root(ds, tmp_path, capsys):
+def test_eval_and_split_reject_a_split_name_escaping_the_dataset_root(ds, tmp_path, capsys):
     make_dataset(tmp_path / "other")
     res = write_csv(tmp_path / "r.csv", [est_line()])
     for name in ("../other/test", "..", "/etc", "test/../../other/test"):
@@ -613,14 +710,14 @@ def test_47_split_escaping_root(ds, tmp_path, capsys):
         raises_naming(BopFormatError, lambda: BopDataset(ds).split(name), "split")
 
 
-def test_48_models_dir_escaping_root(ds, tmp_path):
+def test_dataset_rejects_a_models_folder_escaping_the_dataset_root(ds, tmp_path):
     for name in ("../x", "/tmp", "a/../../b"):
         raises_naming(BopFormatError, lambda: BopDataset(ds, models_subdir=name), "models folder")
 
 
-def test_49_ids_out_of_range(ds):
+def test_split_rejects_out_of_range_or_non_integer_ids_in_paths(ds):
     sp = BopDataset(ds).split("test")
-    for bad in (-1, 10 ** 7, 1.5, True, "../0"):
+    for bad in (-1, 10**7, 1.5, True, "../0"):
         with pytest.raises(BopFormatError):
             sp.rgb(0, bad)
         with pytest.raises(BopFormatError):
@@ -631,6 +728,7 @@ def test_49_ids_out_of_range(ds):
 
 # ---------------------------------------------------------------------------------------------- 50-53 init poses
 
+
 def _problems(t, R=np.eye(3), hw=(H, W)):
     import torch
 
@@ -639,11 +737,15 @@ def _problems(t, R=np.eye(3), hw=(H, W)):
     V, _ = box_arrays()
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
-    return instance_problems(torch.as_tensor(V[None], dtype=torch.float64), torch.as_tensor(T[None]),
-                             torch.as_tensor(K[None]), torch.tensor([hw]))[0]
+    return instance_problems(
+        torch.as_tensor(V[None], dtype=torch.float64),
+        torch.as_tensor(T[None]),
+        torch.as_tensor(K[None]),
+        torch.tensor([hw]),
+    )[0]
 
 
-def test_50_to_53_unusable_initial_poses():
+def test_instance_problems_flags_behind_outside_tiny_or_nan_init_poses():
     assert _problems(T0) is None
     assert "behind the camera" in _problems([0, 0, -500.0])
     assert "behind the camera" in _problems([0, 0, 5.0])  # straddles the camera plane
@@ -653,6 +755,7 @@ def test_50_to_53_unusable_initial_poses():
 
 
 # ---------------------------------------------------------------------------------------------- 54-59 refine
+
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
@@ -669,14 +772,30 @@ def tiny_ckpt(tmp_path_factory):
     return stem
 
 
-def test_54_init_row_not_in_split(ds, tmp_path, tiny_ckpt, capsys):
+def test_refine_rejects_an_init_row_for_an_image_not_in_the_split(ds, tmp_path, tiny_ckpt, capsys):
     res = write_csv(tmp_path / "r.csv", [est_line(), est_line(im=7)])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tiny_ckpt,
-               "--device", "cpu", "--no-progress"], capsys, "r.csv", "image 7")
+    cli_error(
+        [
+            "refine",
+            ds,
+            "--init",
+            res,
+            "--out",
+            tmp_path / "o.csv",
+            "--checkpoint",
+            tiny_ckpt,
+            "--device",
+            "cpu",
+            "--no-progress",
+        ],
+        capsys,
+        "r.csv",
+        "image 7",
+    )
     assert not (tmp_path / "o.csv").exists()
 
 
-def test_55_truncated_checkpoint(ds, tmp_path, tiny_ckpt, capsys):
+def test_refine_rejects_a_truncated_checkpoint_naming_its_weights_file(ds, tmp_path, tiny_ckpt, capsys):
     import shutil
 
     stem = tmp_path / "cut"
@@ -684,11 +803,14 @@ def test_55_truncated_checkpoint(ds, tmp_path, tiny_ckpt, capsys):
     data = Path(str(tiny_ckpt) + ".safetensors").read_bytes()
     Path(str(stem) + ".safetensors").write_bytes(data[: len(data) // 2])
     res = write_csv(tmp_path / "r.csv", [est_line()])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", stem, "--device", "cpu"],
-              capsys, "cut.safetensors")
+    cli_error(
+        ["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", stem, "--device", "cpu"],
+        capsys,
+        "cut.safetensors",
+    )
 
 
-def test_56_other_architecture(ds, tmp_path, tiny_ckpt, capsys):
+def test_refine_rejects_a_checkpoint_of_another_architecture(ds, tmp_path, tiny_ckpt, capsys):
     import shutil
 
     stem = tmp_path / "arch"
@@ -697,11 +819,15 @@ def test_56_other_architecture(ds, tmp_path, tiny_ckpt, capsys):
     Path(str(stem) + ".json").write_text(json.dumps(doc))
     shutil.copy(str(tiny_ckpt) + ".safetensors", str(stem) + ".safetensors")
     res = write_csv(tmp_path / "r.csv", [est_line()])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", stem, "--device", "cpu"],
-              capsys, "arch.json", "architecture")
+    cli_error(
+        ["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", stem, "--device", "cpu"],
+        capsys,
+        "arch.json",
+        "architecture",
+    )
 
 
-def test_57_checkpoint_for_other_objects(ds, tmp_path, tiny_ckpt, capsys):
+def test_refine_rejects_untrained_objects_unless_class_agnostic(ds, tmp_path, tiny_ckpt, capsys):
     """A per-class checkpoint refuses an object it was not trained on; a class-agnostic one (tiny_ckpt) refines
     it as a novel object, with a note."""
     import torch
@@ -716,40 +842,121 @@ def test_57_checkpoint_for_other_objects(ds, tmp_path, tiny_ckpt, capsys):
     save_checkpoint(per_class, SCFlow(cfg), cfg, {"object_ids": [1], "diameters": [54.0], "symmetric": [False]})
     save_ply(box_mesh(), ds / "models" / "obj_000009.ply")
     res = write_csv(tmp_path / "r.csv", [est_line(obj=9)])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", per_class,
-               "--device", "cpu", "--no-progress"], capsys, "[9]", "not trained", "per-class")
+    cli_error(
+        [
+            "refine",
+            ds,
+            "--init",
+            res,
+            "--out",
+            tmp_path / "o.csv",
+            "--checkpoint",
+            per_class,
+            "--device",
+            "cpu",
+            "--no-progress",
+        ],
+        capsys,
+        "[9]",
+        "not trained",
+        "per-class",
+    )
     assert not (tmp_path / "o.csv").exists()
-    code, _, err = run_cli(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tiny_ckpt,
-                            "--device", "cpu", "--no-progress", "--iters", "1"], capsys)
+    code, _, err = run_cli(
+        [
+            "refine",
+            ds,
+            "--init",
+            res,
+            "--out",
+            tmp_path / "o.csv",
+            "--checkpoint",
+            tiny_ckpt,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--iters",
+            "1",
+        ],
+        capsys,
+    )
     assert code == 0 and "not trained on object(s) [9]; it is class-agnostic" in err, err
     assert len(read_results_csv(tmp_path / "o.csv")) == 1
 
 
-def test_58_missing_checkpoint(ds, tmp_path, capsys):
+def test_refine_rejects_a_checkpoint_that_does_not_exist(ds, tmp_path, capsys):
     res = write_csv(tmp_path / "r.csv", [est_line()])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tmp_path / "no_ckpt",
-               "--device", "cpu"], capsys, "no_ckpt")
+    cli_error(
+        [
+            "refine",
+            ds,
+            "--init",
+            res,
+            "--out",
+            tmp_path / "o.csv",
+            "--checkpoint",
+            tmp_path / "no_ckpt",
+            "--device",
+            "cpu",
+        ],
+        capsys,
+        "no_ckpt",
+    )
 
 
 @pytest.mark.parametrize("opt, val", [("--iters", "0"), ("--cycles", "0"), ("--batch-size", "0")])
-def test_59_option_out_of_range(ds, tmp_path, tiny_ckpt, capsys, opt, val):
+def test_refine_rejects_zero_iters_cycles_or_batch_size(ds, tmp_path, tiny_ckpt, capsys, opt, val):
     res = write_csv(tmp_path / "r.csv", [est_line()])
-    cli_error(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tiny_ckpt,
-               "--device", "cpu", "--no-progress", opt, val], capsys, opt)
+    cli_error(
+        [
+            "refine",
+            ds,
+            "--init",
+            res,
+            "--out",
+            tmp_path / "o.csv",
+            "--checkpoint",
+            tiny_ckpt,
+            "--device",
+            "cpu",
+            "--no-progress",
+            opt,
+            val,
+        ],
+        capsys,
+        opt,
+    )
 
 
-def test_60_object_not_in_models(ds, tmp_path, capsys):
+def test_eval_rejects_a_csv_object_missing_from_the_models(ds, tmp_path, capsys):
     res = write_csv(tmp_path / "r.csv", [est_line(), est_line(obj=5)])
-    cli_error(["eval", ds, "--results", res, "--out", tmp_path / "o.json", "--vsd", "off"], capsys, "r.csv:3",
-              "object 5")
+    cli_error(
+        ["eval", ds, "--results", res, "--out", tmp_path / "o.json", "--vsd", "off"], capsys, "r.csv:3", "object 5"
+    )
 
 
 def test_refine_passes_through_unusable_pose_end_to_end(ds, tmp_path, tiny_ckpt, capsys):
     """The documented pass-through: an unusable row is written unchanged, with one warning line for it."""
     rows = [est_line(), est_line(obj=1, t=[0, 0, -400.0], score=0.3)]
     res = write_csv(tmp_path / "r.csv", rows)
-    code, out, err = run_cli(["refine", ds, "--init", res, "--out", tmp_path / "o.csv", "--checkpoint", tiny_ckpt,
-                              "--device", "cpu", "--no-progress", "--iters", "1"], capsys)
+    code, out, err = run_cli(
+        [
+            "refine",
+            ds,
+            "--init",
+            res,
+            "--out",
+            tmp_path / "o.csv",
+            "--checkpoint",
+            tiny_ckpt,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--iters",
+            "1",
+        ],
+        capsys,
+    )
     assert code == 0, err
     got = read_results_csv(tmp_path / "o.csv")
     assert len(got) == 2 and np.array_equal(got[1].t, [0, 0, -400.0]) and got[1].score == 0.3
@@ -759,11 +966,16 @@ def test_refine_passes_through_unusable_pose_end_to_end(ds, tmp_path, tiny_ckpt,
 
 # ---------------------------------------------------------------------------------------------- real process
 
+
 def test_subprocess_one_line_no_traceback(ds, tmp_path):
     """`python -m scflow` end to end: exit 2, one stderr line, no traceback."""
     res = write_csv(tmp_path / "r.csv", [est_line(), "1,2,3"])
-    p = subprocess.run([sys.executable, "-m", "scflow", "eval", str(ds), "--results", str(res), "--out",
-                        str(tmp_path / "o.json")], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "scflow", "eval", str(ds), "--results", str(res), "--out", str(tmp_path / "o.json")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2, p.stderr
     assert "Traceback" not in p.stderr
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
@@ -796,11 +1008,42 @@ def test_refine_and_eval_refuse_an_output_path_that_is_a_directory_before_any_wo
     busy = tmp_path / "a_folder"
     busy.mkdir()
     capsys.readouterr()
-    assert main(["refine", str(ds), "--split", "test", "--init", str(init), "--out", str(busy),
-                 "--checkpoint", "demo", "--no-progress"]) == 2
+    assert (
+        main(
+            [
+                "refine",
+                str(ds),
+                "--split",
+                "test",
+                "--init",
+                str(init),
+                "--out",
+                str(busy),
+                "--checkpoint",
+                "demo",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "a_folder" in err and "is a directory" in err and len(err.strip().splitlines()) == 1
     assert main(["eval", str(ds), "--split", "test", "--results", str(init), "--out", str(busy)]) == 2
-    assert main(["eval", str(ds), "--split", "test", "--results", str(init), "--out", str(tmp_path / "r.json"),
-                 "--errors", str(busy)]) == 2
+    assert (
+        main(
+            [
+                "eval",
+                str(ds),
+                "--split",
+                "test",
+                "--results",
+                str(init),
+                "--out",
+                str(tmp_path / "r.json"),
+                "--errors",
+                str(busy),
+            ]
+        )
+        == 2
+    )
     assert not (tmp_path / "r.json").exists()

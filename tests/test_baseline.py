@@ -1,4 +1,5 @@
 """benchmarks/baselines/dis_pnp.py, the learning-free DIS-flow + RANSAC-PnP baseline."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -62,8 +63,9 @@ def test_baseline_lowers_the_median_add_on_the_demo_split():
     refined, summary = dp.refine_estimates(split, ds.models_dir, sub, dp.Params(iters=3), log=lambda m: None)
     assert summary["instances"] == len(sub) >= 20 and summary["passed_through"] == 0
     assert summary["pnp_updates"] > 0 and summary["ms_per_object"] > 0
-    assert all(r.time > 0 and (r.scene_id, r.im_id, r.obj_id) == (e.scene_id, e.im_id, e.obj_id)
-               for r, e in zip(refined, sub))
+    assert all(
+        r.time > 0 and (r.scene_id, r.im_id, r.obj_id) == (e.scene_id, e.im_id, e.obj_id) for r, e in zip(refined, sub)
+    )
     from scflow.eval.api import load_object_models
 
     models = load_object_models(Path(ds.models_dir), info, {e.obj_id for e in sub})

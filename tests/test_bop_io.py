@@ -1,4 +1,5 @@
 """BOP JSON, models_info + symmetries, scene files, images, results CSV and the dataset reader."""
+
 from __future__ import annotations
 
 import json
@@ -11,11 +12,27 @@ from scipy.spatial.transform import Rotation
 from scflow.bop.dataset import BopDataset, GtInstance
 from scflow.bop.images import read_depth, read_mask, read_rgb, write_depth, write_mask, write_rgb
 from scflow.bop.jsonio import load_json, save_json
-from scflow.bop.models import (ModelInfo, is_symmetric, load_models, load_models_info, model_path,
-                               save_models_info, symmetry_transformations)
+from scflow.bop.models import (
+    ModelInfo,
+    is_symmetric,
+    load_models,
+    load_models_info,
+    model_path,
+    save_models_info,
+    symmetry_transformations,
+)
 from scflow.bop.results import PoseEstimate, read_results_csv, write_results_csv
-from scflow.bop.scene import (Target, load_scene_camera, load_scene_gt, load_scene_gt_info, load_test_targets,
-                              save_scene_camera, save_scene_gt, save_scene_gt_info, save_test_targets)
+from scflow.bop.scene import (
+    Target,
+    load_scene_camera,
+    load_scene_gt,
+    load_scene_gt_info,
+    load_test_targets,
+    save_scene_camera,
+    save_scene_gt,
+    save_scene_gt_info,
+    save_test_targets,
+)
 from scflow.errors import BopFormatError
 
 
@@ -40,8 +57,10 @@ def test_models_info_roundtrip_and_errors(tmp_path):
     S = np.eye(4)
     S[:3, :3] = _rz(180)
     S[:3, 3] = [0, 0, 5]
-    infos = {1: ModelInfo(100.0, np.array([-1.0, -2, -3]), np.array([2.0, 4, 6])),
-             7: ModelInfo(50.0, np.zeros(3), np.ones(3), [S], [{"axis": [0, 0, 1], "offset": [0, 0, 0]}])}
+    infos = {
+        1: ModelInfo(100.0, np.array([-1.0, -2, -3]), np.array([2.0, 4, 6])),
+        7: ModelInfo(50.0, np.zeros(3), np.ones(3), [S], [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]),
+    }
     save_models_info(tmp_path / "models_info.json", infos)
     raw = json.loads((tmp_path / "models_info.json").read_text())
     assert set(raw["1"]) == {"diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"}
@@ -49,10 +68,13 @@ def test_models_info_roundtrip_and_errors(tmp_path):
     np.testing.assert_allclose(back[7].symmetries_discrete[0], S)
     assert back[1].min.tolist() == [-1, -2, -3] and back[7].diameter == 50.0
     assert not is_symmetric(back[1]) and is_symmetric(back[7])
-    for bad, msg in [({"1": {"min_x": 0}}, "diameter"), ({"1": {"diameter": -3}}, "positive"),
-                     ({"1": {"diameter": 3, "symmetries_discrete": [[1, 2]]}}, "16 numbers"),
-                     ({"1": {"diameter": 3, "symmetries_continuous": [{"axis": [0, 0, 1]}]}}, "offset"),
-                     ({"x": {"diameter": 3}}, "object id")]:
+    for bad, msg in [
+        ({"1": {"min_x": 0}}, "diameter"),
+        ({"1": {"diameter": -3}}, "positive"),
+        ({"1": {"diameter": 3, "symmetries_discrete": [[1, 2]]}}, "16 numbers"),
+        ({"1": {"diameter": 3, "symmetries_continuous": [{"axis": [0, 0, 1]}]}}, "offset"),
+        ({"x": {"diameter": 3}}, "object id"),
+    ]:
         (tmp_path / "b.json").write_text(json.dumps(bad))
         with pytest.raises(BopFormatError, match=msg):
             load_models_info(tmp_path / "b.json")
@@ -97,8 +119,10 @@ def test_scene_files_roundtrip(tmp_path):
     gt = load_scene_gt(tmp_path / "g.json")
     np.testing.assert_allclose(gt[3][0]["cam_R_m2c"], R, atol=1e-15)
     assert gt[3][0]["obj_id"] == 5 and gt[3][0]["cam_t_m2c"].shape == (3,)
-    save_scene_gt_info(tmp_path / "i.json", {3: [{"bbox_obj": [1, 2, 3, 4], "bbox_visib": [-1, -1, -1, -1],
-                                                 "px_count_all": 10, "visib_fract": 0.5}]})
+    save_scene_gt_info(
+        tmp_path / "i.json",
+        {3: [{"bbox_obj": [1, 2, 3, 4], "bbox_visib": [-1, -1, -1, -1], "px_count_all": 10, "visib_fract": 0.5}]},
+    )
     assert load_scene_gt_info(tmp_path / "i.json")[3][0]["bbox_obj"].tolist() == [1, 2, 3, 4]
     save_test_targets(tmp_path / "t.json", [Target(1, 3, 5, 2)])
     assert load_test_targets(tmp_path / "t.json") == [Target(1, 3, 5, 2)]
@@ -159,18 +183,21 @@ def _line(R="1 0 0 0 1 0 0 0 1", t="0 0 500", time="0.1", ids="1,2,3", score="0.
     return f"{ids},{score},{R},{t},{time}"
 
 
-@pytest.mark.parametrize("lines, msg", [
-    ([_line(), "1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 500"], r"r.csv:3: expected 7"),
-    ([_line(ids="1,x,3")], r"r.csv:2: im_id 'x' is not an integer"),
-    ([_line(score="abc")], r"r.csv:2: score .* non-number"),
-    ([_line(t="0 nan 500")], r"r.csv:2: t has NaN"),
-    ([_line(R="1 0 0 0 1 0 0 0")], r"r.csv:2: R must have 9"),
-    ([_line(R="1 0.1 0 0 1 0 0 0 1")], r"r.csv:2: R is not orthonormal"),
-    ([_line(R="-1 0 0 0 1 0 0 0 1")], r"r.csv:2: R has determinant -1"),
-    ([_line(), _line(ids="1,2,4", time="0.2")], r"r.csv:3: time 0.2 differs .* line 2"),
-    ([_line(), _line(ids="1,2,4"), _line()], r"r.csv:4: duplicate of line 2"),
-    ([_line(t="0.01 0.02 0.7"), _line(ids="1,2,4", t="0 0 -0.5")], r"r.csv: every translation .* metres"),
-])
+@pytest.mark.parametrize(
+    "lines, msg",
+    [
+        ([_line(), "1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 500"], r"r.csv:3: expected 7"),
+        ([_line(ids="1,x,3")], r"r.csv:2: im_id 'x' is not an integer"),
+        ([_line(score="abc")], r"r.csv:2: score .* non-number"),
+        ([_line(t="0 nan 500")], r"r.csv:2: t has NaN"),
+        ([_line(R="1 0 0 0 1 0 0 0")], r"r.csv:2: R must have 9"),
+        ([_line(R="1 0.1 0 0 1 0 0 0 1")], r"r.csv:2: R is not orthonormal"),
+        ([_line(R="-1 0 0 0 1 0 0 0 1")], r"r.csv:2: R has determinant -1"),
+        ([_line(), _line(ids="1,2,4", time="0.2")], r"r.csv:3: time 0.2 differs .* line 2"),
+        ([_line(), _line(ids="1,2,4"), _line()], r"r.csv:4: duplicate of line 2"),
+        ([_line(t="0.01 0.02 0.7"), _line(ids="1,2,4", t="0 0 -0.5")], r"r.csv: every translation .* metres"),
+    ],
+)
 def test_results_errors(tmp_path, lines, msg):
     (tmp_path / "r.csv").write_text("scene_id,im_id,obj_id,score,R,t,time\n" + "\n".join(lines) + "\n")
     with pytest.raises(BopFormatError, match=msg):
@@ -190,17 +217,26 @@ def _make_dataset(root, with_targets=False):
     tm = trimesh.creation.box((40, 50, 60))
     for oid in (1, 2):
         save_ply(Mesh(np.asarray(tm.vertices, np.float32), np.asarray(tm.faces)), model_path(root / "models", oid))
-    save_models_info(root / "models" / "models_info.json",
-                     {i: ModelInfo(float(np.sqrt(40**2 + 50**2 + 60**2)), np.array([-20.0, -25, -30]),
-                                   np.array([40.0, 50, 60])) for i in (1, 2)})
+    save_models_info(
+        root / "models" / "models_info.json",
+        {
+            i: ModelInfo(float(np.sqrt(40**2 + 50**2 + 60**2)), np.array([-20.0, -25, -30]), np.array([40.0, 50, 60]))
+            for i in (1, 2)
+        },
+    )
     K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])
     rng = np.random.default_rng(0)
     for sid, ext in ((1, ".png"), (4, ".jpg")):
         sdir = root / "test" / f"{sid:06d}"
         save_scene_camera(sdir / "scene_camera.json", {i: {"cam_K": K, "depth_scale": 0.1} for i in (0, 5)})
-        gt = {i: [{"obj_id": 1, "cam_R_m2c": _rz(10 * i), "cam_t_m2c": [0, 0, 600 + i]},
-                  {"obj_id": 2, "cam_R_m2c": np.eye(3), "cam_t_m2c": [5, 5, 700]},
-                  {"obj_id": 1, "cam_R_m2c": np.eye(3), "cam_t_m2c": [-5, 5, 800]}] for i in (0, 5)}
+        gt = {
+            i: [
+                {"obj_id": 1, "cam_R_m2c": _rz(10 * i), "cam_t_m2c": [0, 0, 600 + i]},
+                {"obj_id": 2, "cam_R_m2c": np.eye(3), "cam_t_m2c": [5, 5, 700]},
+                {"obj_id": 1, "cam_R_m2c": np.eye(3), "cam_t_m2c": [-5, 5, 800]},
+            ]
+            for i in (0, 5)
+        }
         save_scene_gt(sdir / "scene_gt.json", gt)
         save_scene_gt_info(sdir / "scene_gt_info.json", {i: [{"visib_fract": 0.5}] * 3 for i in (0, 5)})
         for i in (0, 5):

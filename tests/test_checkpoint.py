@@ -1,4 +1,5 @@
 """Checkpoints: safetensors + JSON round trip, SHA-256 check, truncation, architecture mismatch, no pickle."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -7,8 +8,14 @@ import json
 import pytest
 import torch
 
-from scflow.checkpoint import (CheckpointMeta, load_checkpoint, load_model_for_inference, load_training_state,
-                               save_checkpoint, sha256_file)
+from scflow.checkpoint import (
+    CheckpointMeta,
+    load_checkpoint,
+    load_model_for_inference,
+    load_training_state,
+    save_checkpoint,
+    sha256_file,
+)
 from scflow.config import get_preset
 from scflow.errors import CheckpointError
 from scflow.model.scflow import SCFlow
@@ -24,8 +31,9 @@ def _tiny(**kw):
 
 def _trained_optimizer(model):
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=10, pct_start=0.05,
-                                                anneal_strategy="linear", cycle_momentum=False)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=1e-3, total_steps=10, pct_start=0.05, anneal_strategy="linear", cycle_momentum=False
+    )
     for _ in range(2):
         loss = sum((p.float() ** 2).sum() for p in model.parameters())
         opt.zero_grad()
@@ -38,8 +46,9 @@ def _trained_optimizer(model):
 def test_round_trip_weights_meta_and_optimizer(tmp_path, weights_file):
     model, mcfg, tc = _tiny()
     opt, sched = _trained_optimizer(model)
-    jpath = save_checkpoint(tmp_path / "last", model, mcfg, {**META, "train_config": tc}, opt, sched,
-                            extra={"note": "x"})
+    jpath = save_checkpoint(
+        tmp_path / "last", model, mcfg, {**META, "train_config": tc}, opt, sched, extra={"note": "x"}
+    )
     doc = json.loads(jpath.read_text())
     assert doc["sha256"] == sha256_file(weights_file(tmp_path / "last"))
     assert doc["weights_file"] == "last-0000012.safetensors"  # training checkpoints name step files
@@ -57,8 +66,9 @@ def test_round_trip_weights_meta_and_optimizer(tmp_path, weights_file):
     # Optimiser + scheduler: a fresh pair restored from the checkpoint takes the same next step.
     model3, _, _ = load_checkpoint(tmp_path / "last", "cpu")
     opt3 = torch.optim.AdamW(model3.parameters(), lr=1e-3, weight_decay=1e-4)
-    sched3 = torch.optim.lr_scheduler.OneCycleLR(opt3, max_lr=1e-3, total_steps=10, pct_start=0.05,
-                                                 anneal_strategy="linear", cycle_momentum=False)
+    sched3 = torch.optim.lr_scheduler.OneCycleLR(
+        opt3, max_lr=1e-3, total_steps=10, pct_start=0.05, anneal_strategy="linear", cycle_momentum=False
+    )
     load_training_state(tmp_path / "last", opt3, sched3)
     assert sched3.get_last_lr() == pytest.approx(sched.get_last_lr(), rel=0, abs=0)
     for m, o, s in ((model, opt, sched), (model3, opt3, sched3)):
@@ -153,7 +163,7 @@ def test_bad_json_and_pickle_are_refused(tmp_path):
 def _header(path):
     raw = open(path, "rb").read()
     n = int.from_bytes(raw[:8], "little")
-    return raw[8:8 + n].decode(), n
+    return raw[8 : 8 + n].decode(), n
 
 
 def test_identical_saves_give_identical_bytes(tmp_path, weights_file):
@@ -167,8 +177,13 @@ def test_identical_saves_give_identical_bytes(tmp_path, weights_file):
         doc = json.loads((tmp_path / f"c{i}.json").read_text())
         names = (doc.pop("weights_file"), doc.pop("optimizer_file"))
         assert names == (f"c{i}-0000012.safetensors", f"c{i}-0000012.optim.safetensors")
-        shas.add((sha256_file(weights_file(tmp_path / f"c{i}")), sha256_file(weights_file(tmp_path / f"c{i}", "optimizer_file")),
-                  json.dumps(doc)))
+        shas.add(
+            (
+                sha256_file(weights_file(tmp_path / f"c{i}")),
+                sha256_file(weights_file(tmp_path / f"c{i}", "optimizer_file")),
+                json.dumps(doc),
+            )
+        )
     assert len(shas) == 1
     text, n = _header(weights_file(tmp_path / "c0"))
     meta = json.loads(text)["__metadata__"]

@@ -1,9 +1,10 @@
 """Configs: presets, validation, checkpoint dict round trip."""
+
 import json
 
 import pytest
 
-from scflow.config import (PRESETS, ModelConfig, TrainConfig, config_from_dict, config_to_dict, get_preset)
+from scflow.config import PRESETS, ModelConfig, TrainConfig, config_from_dict, config_to_dict, get_preset
 from scflow.errors import CheckpointError, InputError
 
 

@@ -1,4 +1,5 @@
 """scflow.crop: box, M / K_crop consistency, image sampling against pixel-centre closed forms and OpenCV."""
+
 import cv2
 import numpy as np
 import pytest
@@ -29,8 +30,9 @@ def test_box_is_square_scaled_tight_box():
     assert torch.allclose(ct.box, ref, atol=1e-9)
     # box edges map to the crop's outer pixel edges -0.5 and S-0.5
     corners = torch.stack([ct.box[:, :2], ct.box[:, 2:]], 1)
-    assert torch.allclose(map_points(corners, ct.M),
-                          torch.tensor([[-0.5, -0.5], [255.5, 255.5]], dtype=torch.float64).expand(2, 2, 2))
+    assert torch.allclose(
+        map_points(corners, ct.M), torch.tensor([[-0.5, -0.5], [255.5, 255.5]], dtype=torch.float64).expand(2, 2, 2)
+    )
     # per-item scale
     ct2 = crop_transform(pts, T, K, 128, scale=torch.tensor([1.0, 1.25], dtype=torch.float64))
     w = ct2.box[:, 2] - ct2.box[:, 0]
@@ -86,13 +88,19 @@ def test_matches_opencv_warp_affine_and_padding():
     # box partly outside the image (left and top)
     M = box_to_matrix(torch.tensor([[-10.0, -6.0, 40.0, 44.0]]), S)
     out = crop_images(torch.from_numpy(img).permute(2, 0, 1)[None], M, S, pad=0.5)[0].permute(1, 2, 0).numpy()
-    ref = cv2.warpAffine(img, M[0, :2].numpy().astype(np.float64), (S, S), flags=cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0.5, 0.5, 0.5))
+    ref = cv2.warpAffine(
+        img,
+        M[0, :2].numpy().astype(np.float64),
+        (S, S),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(0.5, 0.5, 0.5),
+    )
     src = unmap_points(G.pixel_grid(S, S).reshape(1, -1, 2), M)[0].reshape(S, S, 2).numpy()
     inside = (src[..., 0] >= 0) & (src[..., 0] <= W - 1) & (src[..., 1] >= 0) & (src[..., 1] <= H - 1)
     outside = (src[..., 0] < -1) | (src[..., 1] < -1)
     assert inside.sum() > 500 and outside.sum() > 100
-    assert np.abs(out[inside] - ref[inside]).max() < 0.02      # cv2 uses 5-bit fixed-point weights
+    assert np.abs(out[inside] - ref[inside]).max() < 0.02  # cv2 uses 5-bit fixed-point weights
     assert np.allclose(out[outside], 0.5)
 
 

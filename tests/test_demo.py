@@ -1,4 +1,5 @@
 """Contour overlays, iteration strips and the demo pipeline (on a small GT dataset made here)."""
+
 from __future__ import annotations
 
 import json
@@ -57,9 +58,9 @@ def test_refinement_figure_colours_and_layout(renderer):
     # Object 1 moved 120 mm at 600 mm depth (100 px): red contour left of the image centre, green right.
     assert red[:, :150].sum() > 50 and green[:, 170:].sum() > 50
     assert red[:, 170:].sum() < green[:, 170:].sum()
-    strip = fig[H + 4:H + 4 + 64]
-    assert np.all(strip[:, :64] == RED, -1).sum() > 20       # the input tile's contour
-    assert np.all(strip[:, 64:] == GREEN, -1).sum() > 100     # iteration tiles
+    strip = fig[H + 4 : H + 4 + 64]
+    assert np.all(strip[:, :64] == RED, -1).sum() > 20  # the input tile's contour
+    assert np.all(strip[:, 64:] == GREEN, -1).sum() > 100  # iteration tiles
 
 
 def make_gt_dataset(root: Path, n_images=2):
@@ -81,13 +82,22 @@ def make_gt_dataset(root: Path, n_images=2):
     for im, items in gts.items():
         bg = rng.uniform(0.2, 0.8, (H, W, 3)).astype(np.float32)
         for o, T in items:
-            r = ren.render([o], torch.as_tensor(T, dtype=torch.float32)[None],
-                           torch.as_tensor(K_IMG, dtype=torch.float32)[None], (H, W))
+            r = ren.render(
+                [o],
+                torch.as_tensor(T, dtype=torch.float32)[None],
+                torch.as_tensor(K_IMG, dtype=torch.float32)[None],
+                (H, W),
+            )
             bg = np.where(r.mask[0, ..., None].numpy(), r.rgb[0].numpy(), bg)
         write_rgb(scene / "rgb" / f"{im:06d}.png", (bg * 255).astype(np.uint8))
     save_scene_camera(scene / "scene_camera.json", {i: {"cam_K": K_IMG, "depth_scale": 1.0} for i in gts})
-    save_scene_gt(scene / "scene_gt.json", {i: [{"obj_id": o, "cam_R_m2c": T[:3, :3], "cam_t_m2c": T[:3, 3]}
-                                                for o, T in items] for i, items in gts.items()})
+    save_scene_gt(
+        scene / "scene_gt.json",
+        {
+            i: [{"obj_id": o, "cam_R_m2c": T[:3, :3], "cam_t_m2c": T[:3, 3]} for o, T in items]
+            for i, items in gts.items()
+        },
+    )
 
 
 def test_demo_pipeline_writes_everything(tmp_path):
@@ -99,11 +109,25 @@ def test_demo_pipeline_writes_everything(tmp_path):
     make_gt_dataset(tmp_path / "ds")
     ckpt = save_tiny(tmp_path / "ck" / "tiny")
     logs = []
-    res = run_demo(tmp_path / "out", checkpoint=str(ckpt), device="cpu", iters=2, dataset_dir=tmp_path / "ds",
-                   progress=False, log=logs.append)
+    res = run_demo(
+        tmp_path / "out",
+        checkpoint=str(ckpt),
+        device="cpu",
+        iters=2,
+        dataset_dir=tmp_path / "ds",
+        progress=False,
+        log=logs.append,
+    )
     out = tmp_path / "out"
-    for name in ("init.csv", "refined.csv", "report_init.json", "report_refined.json", "summary.json",
-                 "000001_000000.png", "000001_000001.png"):
+    for name in (
+        "init.csv",
+        "refined.csv",
+        "report_init.json",
+        "report_refined.json",
+        "summary.json",
+        "000001_000000.png",
+        "000001_000001.png",
+    ):
         assert (out / name).is_file(), name
     init, ref = read_results_csv(out / "init.csv"), read_results_csv(out / "refined.csv")
     assert len(init) == len(ref) == 3 and res["instances"] == 3 and res["figures"] == 2
@@ -112,10 +136,19 @@ def test_demo_pipeline_writes_everything(tmp_path):
     gt_t = np.stack([GOOD[0][:3, 3], GOOD[1][:3, 3], GOOD[2][:3, 3]])
     d = np.stack([e.t for e in init]) - gt_t
     assert np.all(np.abs(d) < 200) and np.abs(d).max() > 0.1
-    again = run_demo(tmp_path / "out2", checkpoint=str(ckpt), device="cpu", iters=2, figures=False,
-                     dataset_dir=tmp_path / "ds", progress=False, log=logs.append)
-    assert np.array_equal(np.stack([e.t for e in read_results_csv(tmp_path / "out2" / "init.csv")]),
-                          np.stack([e.t for e in init]))
+    again = run_demo(
+        tmp_path / "out2",
+        checkpoint=str(ckpt),
+        device="cpu",
+        iters=2,
+        figures=False,
+        dataset_dir=tmp_path / "ds",
+        progress=False,
+        log=logs.append,
+    )
+    assert np.array_equal(
+        np.stack([e.t for e in read_results_csv(tmp_path / "out2" / "init.csv")]), np.stack([e.t for e in init])
+    )
     ds = BopDataset(tmp_path / "ds")
     expect = perturbed_initial_poses(ds.split("test"), "detector", 0, ds.models_info)
     assert np.array_equal(np.stack([e.t for e in expect]), np.stack([e.t for e in init]))
@@ -155,8 +188,10 @@ def test_demo_init_noise_option(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "c").exists()
 
 
-@pytest.mark.skipif(not (ASSETS / "demo_refiner.safetensors").is_file() or not os.environ.get("SCFLOW_SLOW_TESTS"),
-                    reason="needs the shipped demo checkpoint and SCFLOW_SLOW_TESTS=1 (runs the full demo)")
+@pytest.mark.skipif(
+    not (ASSETS / "demo_refiner.safetensors").is_file() or not os.environ.get("SCFLOW_SLOW_TESTS"),
+    reason="needs the shipped demo checkpoint and SCFLOW_SLOW_TESTS=1 (runs the full demo)",
+)
 def test_full_demo_cli(tmp_path):
     from scflow.cli import main
 

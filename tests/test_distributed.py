@@ -1,5 +1,6 @@
 """Multi-process runs: `torchrun -m scflow train` with gloo on CPU (rank 0 writes, distinct data per rank,
 resume under DDP) and `scflow refine` sharding (--shard I/N, --merge, automatic shards under torchrun)."""
+
 from __future__ import annotations
 
 import csv
@@ -43,8 +44,9 @@ def train_data(tmp_path_factory, block_models):
     from scflow.synth import synthesize
 
     out = tmp_path_factory.mktemp("ddp_data") / "ds"
-    synthesize(block_models, out, "train", n_images=12, seed=0, objects_per_image=(1, 2), width=320, height=240,
-               progress=False)
+    synthesize(
+        block_models, out, "train", n_images=12, seed=0, objects_per_image=(1, 2), width=320, height=240, progress=False
+    )
     return out
 
 
@@ -58,9 +60,32 @@ train(TrainOptions(data=[data], out=out, config="tiny", steps=4, batch_size=2, s
 
 
 def _train_args(data, out):
-    return ["-m", "scflow", "train", "--data", data, "--config", "tiny", "--out", out, "--steps", 4,
-            "--batch-size", 2, "--workers", 0, "--seed", 1, "--renderer", "torch", "--no-progress",
-            "--log-every", 1, "--checkpoint-every", 1]
+    return [
+        "-m",
+        "scflow",
+        "train",
+        "--data",
+        data,
+        "--config",
+        "tiny",
+        "--out",
+        out,
+        "--steps",
+        4,
+        "--batch-size",
+        2,
+        "--workers",
+        0,
+        "--seed",
+        1,
+        "--renderer",
+        "torch",
+        "--no-progress",
+        "--log-every",
+        1,
+        "--checkpoint-every",
+        1,
+    ]
 
 
 def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_data, tmp_path, weights_file):
@@ -101,8 +126,18 @@ def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_d
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        train(TrainOptions(data=[str(train_data)], out=str(tmp_path / "c"), config="tiny", steps=4, batch_size=2,
-                           seed=1, renderer="torch", progress=False))
+        train(
+            TrainOptions(
+                data=[str(train_data)],
+                out=str(tmp_path / "c"),
+                config="tiny",
+                steps=4,
+                batch_size=2,
+                seed=1,
+                renderer="torch",
+                progress=False,
+            )
+        )
     finally:
         torch.set_num_threads(n)
     wc = load_file(weights_file(tmp_path / "c" / "last"))
@@ -113,8 +148,10 @@ def test_torchrun_gloo_train_rank0_writes_ranks_see_distinct_data_resume(train_d
 def _rows(keys_objs):
     from scflow.bop.results import PoseEstimate
 
-    return [PoseEstimate(s, im, o, 0.5, np.eye(3), np.array([0.0, 0.0, 600.0 + i]), 0.1)
-            for i, (s, im, o) in enumerate(keys_objs)]
+    return [
+        PoseEstimate(s, im, o, 0.5, np.eye(3), np.array([0.0, 0.0, 600.0 + i]), 0.1)
+        for i, (s, im, o) in enumerate(keys_objs)
+    ]
 
 
 def test_parse_shard_and_partition():
@@ -171,7 +208,9 @@ def refine_setup(tmp_path_factory, block_models):
         for i in range(3):
             write_rgb(sdir / "rgb" / f"{i:06d}.png", rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
             for j in range(1 + (i + s) % 2):
-                rows.append(PoseEstimate(s, i, 1, 0.3 + 0.1 * j, np.eye(3), np.array([-40.0 + 50 * j, 5.0 * i, 650.0]), 1.0))
+                rows.append(
+                    PoseEstimate(s, i, 1, 0.3 + 0.1 * j, np.eye(3), np.array([-40.0 + 50 * j, 5.0 * i, 650.0]), 1.0)
+                )
     rows = rows[::-1]  # not sorted by image: merge must restore this order
     behind = PoseEstimate(2, 2, 1, 0.2, np.eye(3), np.array([0.0, 0.0, -400.0]), 1.0)
     rows.append(behind)  # row 10: passed through, in shard 1 (image number 5), as that shard's row 4
@@ -193,7 +232,9 @@ def _refine(*argv):
 
 
 def _same_rows(a, b, atol=1e-4):
-    assert [(e.scene_id, e.im_id, e.obj_id, e.score) for e in a] == [(e.scene_id, e.im_id, e.obj_id, e.score) for e in b]
+    assert [(e.scene_id, e.im_id, e.obj_id, e.score) for e in a] == [
+        (e.scene_id, e.im_id, e.obj_id, e.score) for e in b
+    ]
     for x, y in zip(a, b):
         assert np.allclose(x.R, y.R, atol=atol) and np.allclose(x.t, y.t, atol=atol * 1000)
 
@@ -215,7 +256,9 @@ def test_refine_shards_merge_to_the_unsharded_result(refine_setup, tmp_path, cap
     assert not {(e.scene_id, e.im_id) for e in s0} & {(e.scene_id, e.im_id) for e in s1}
     assert not np.allclose(full[0].t, init_rows[0].t)  # the network moved the poses
     capsys.readouterr()
-    assert _refine("--merge", tmp_path / "s1.csv", tmp_path / "s0.csv", "--init", init, "--out", tmp_path / "m.csv") == 0
+    assert (
+        _refine("--merge", tmp_path / "s1.csv", tmp_path / "s0.csv", "--init", init, "--out", tmp_path / "m.csv") == 0
+    )
     assert "merged 10 rows" in capsys.readouterr().err
     _same_rows(read_results_csv(tmp_path / "m.csv"), full)
     # The same shard twice: exit 2, one line naming both files.

@@ -5,6 +5,7 @@ a quoted section after it (`docs/method.md, "Training"`) or a step (`docs/method
 heading of that document; relative links between the docs must resolve; and nothing may point at files
 that only exist outside a clone (`../shared/...`, `/work/shared/...`).
 """
+
 from __future__ import annotations
 
 import re
@@ -18,8 +19,10 @@ SKIP_DIRS = {"__pycache__", ".git", ".venv", "build", ".pytest_cache"}
 
 # `docs/<path>` not inside another path (so "bop_toolkit/docs/x.md" is not ours), optionally followed by
 # a quoted section name or a step number: docs/method.md, "Evaluation protocols" | docs/method.md step 1
-DOC_REF = re.compile(r'(?<![\w./-])docs/((?:[\w.-]+/)*[\w.-]*\w)'
-                     r'(?:[,:]?\s*(?:"([^"\n]+)"|steps?\s+(\d+)(?:\s*-\s*(\d+))?))?')
+DOC_REF = re.compile(
+    r"(?<![\w./-])docs/((?:[\w.-]+/)*[\w.-]*\w)"
+    r'(?:[,:]?\s*(?:"([^"\n]+)"|steps?\s+(\d+)(?:\s*-\s*(\d+))?))?'
+)
 MD_LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
 # Paths that exist on the authors' machine but not in a user's clone.
 OUTSIDE = re.compile(r"(?:\.\./)+shared\b|/work/shared\b|(?<![\w-])shared/(?:docs|paper)/")
@@ -122,10 +125,13 @@ def test_links_between_docs_resolve():
     assert not bad, "broken links:\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("tops, pattern", [
-    (("src",), OUTSIDE_SRC),
-    (("src", "benchmarks", "scripts", "docs", "README.md", "tests"), OUTSIDE),
-])
+@pytest.mark.parametrize(
+    "tops, pattern",
+    [
+        (("src",), OUTSIDE_SRC),
+        (("src", "benchmarks", "scripts", "docs", "README.md", "tests"), OUTSIDE),
+    ],
+)
 def test_no_paths_outside_the_repository(tops, pattern):
     bad = []
     for f in _text_files(*tops):

@@ -1,4 +1,5 @@
 """benchmarks/error_budget.py: replacing parts of a pose keeps the others exactly."""
+
 import importlib.util
 from pathlib import Path
 
@@ -7,7 +8,8 @@ import numpy as np
 from scflow.bop.results import PoseEstimate
 
 spec = importlib.util.spec_from_file_location(
-    "error_budget", Path(__file__).resolve().parents[1] / "benchmarks" / "error_budget.py")
+    "error_budget", Path(__file__).resolve().parents[1] / "benchmarks" / "error_budget.py"
+)
 eb = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(eb)
 

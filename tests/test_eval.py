@@ -1,4 +1,5 @@
 """End-to-end checks of scflow.eval on small hand-built BOP datasets (poses with known errors)."""
+
 import csv
 import json
 import math
@@ -16,14 +17,26 @@ from scflow.eval.api import read_ply_vertices
 W, H = 160, 120
 K = np.array([[300.0, 0.0, 79.5], [0.0, 300.0, 59.5], [0.0, 0.0, 1.0]])
 BOX = (40.0, 30.0, 20.0)
-BOX_D = math.sqrt(40.0 ** 2 + 30.0 ** 2 + 20.0 ** 2)
+BOX_D = math.sqrt(40.0**2 + 30.0**2 + 20.0**2)
 
 
 def _box():
     sx, sy, sz = (s / 2 for s in BOX)
     V = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)])
-    F = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+    F = [
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 6, 7],
+        [4, 7, 5],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ]
     return V, np.array(F)
 
 
@@ -53,9 +66,20 @@ def _fix_winding(V, F):
 def _write_ply(path, V, F):
     F = _fix_winding(V, F)
     N = V / np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-9)
-    lines = ["ply", "format ascii 1.0", f"element vertex {len(V)}", "property float x", "property float y",
-             "property float z", "property float nx", "property float ny", "property float nz",
-             f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(V)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property float nx",
+        "property float ny",
+        "property float nz",
+        f"element face {len(F)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     lines += [" ".join(f"{x:.6f}" for x in (*v, *n)) for v, n in zip(V, N)]
     lines += ["3 " + " ".join(str(int(i)) for i in f) for f in F]
     path.write_text("\n".join(lines) + "\n")
@@ -67,8 +91,15 @@ def _diameter(V):
 
 def _info(V, **sym):
     lo, hi = V.min(0), V.max(0)
-    d = {"diameter": _diameter(V), "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
-         "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}
+    d = {
+        "diameter": _diameter(V),
+        "min_x": lo[0],
+        "min_y": lo[1],
+        "min_z": lo[2],
+        "size_x": hi[0] - lo[0],
+        "size_y": hi[1] - lo[1],
+        "size_z": hi[2] - lo[2],
+    }
     d.update(sym)
     return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in d.items()}
 
@@ -91,15 +122,23 @@ def make_dataset(root, images, depth=False, targets=None, models=None):
     sdir = root / "test" / "000001"
     sdir.mkdir(parents=True)
     cam = {str(i): {"cam_K": K.ravel().tolist(), "depth_scale": 0.1} for i in images}
-    gt = {str(i): [{"obj_id": o, "cam_R_m2c": np.asarray(R).ravel().tolist(), "cam_t_m2c": list(map(float, t))}
-                   for o, R, t, _ in insts] for i, insts in images.items()}
-    info = {str(i): [{"visib_fract": v, "px_count_all": 100, "px_count_visib": int(100 * v)} for *_, v in insts]
-            for i, insts in images.items()}
+    gt = {
+        str(i): [
+            {"obj_id": o, "cam_R_m2c": np.asarray(R).ravel().tolist(), "cam_t_m2c": list(map(float, t))}
+            for o, R, t, _ in insts
+        ]
+        for i, insts in images.items()
+    }
+    info = {
+        str(i): [{"visib_fract": v, "px_count_all": 100, "px_count_visib": int(100 * v)} for *_, v in insts]
+        for i, insts in images.items()
+    }
     (sdir / "scene_camera.json").write_text(json.dumps(cam))
     (sdir / "scene_gt.json").write_text(json.dumps(gt))
     (sdir / "scene_gt_info.json").write_text(json.dumps(info))
-    (root / "camera.json").write_text(json.dumps({"width": W, "height": H, "fx": 300.0, "fy": 300.0,
-                                                  "cx": 79.5, "cy": 59.5, "depth_scale": 0.1}))
+    (root / "camera.json").write_text(
+        json.dumps({"width": W, "height": H, "fx": 300.0, "fy": 300.0, "cx": 79.5, "cy": 59.5, "depth_scale": 0.1})
+    )
     if targets is not None:
         (root / "test_targets_bop19.json").write_text(json.dumps(targets))
     if depth:
@@ -114,10 +153,18 @@ def make_dataset(root, images, depth=False, targets=None, models=None):
             ren.add_mesh(o, m)
         (sdir / "depth").mkdir()
         for i, insts in images.items():
-            poses = np.stack([np.block([[np.asarray(R), np.asarray(t, float)[:, None]], [np.zeros((1, 3)), 1]])
-                              for _, R, t, _ in insts])
-            d = ren.render([o for o, *_ in insts], torch.as_tensor(poses, dtype=torch.float32),
-                           torch.as_tensor(np.repeat(K[None], len(insts), 0), dtype=torch.float32), (H, W)).depth.numpy()
+            poses = np.stack(
+                [
+                    np.block([[np.asarray(R), np.asarray(t, float)[:, None]], [np.zeros((1, 3)), 1]])
+                    for _, R, t, _ in insts
+                ]
+            )
+            d = ren.render(
+                [o for o, *_ in insts],
+                torch.as_tensor(poses, dtype=torch.float32),
+                torch.as_tensor(np.repeat(K[None], len(insts), 0), dtype=torch.float32),
+                (H, W),
+            ).depth.numpy()
             d = np.where(d > 0, d, np.inf).min(0)
             write_depth(sdir / "depth" / f"{i:06d}.png", np.where(np.isfinite(d), d, 0), 0.1)
     return root
@@ -128,8 +175,10 @@ def _est(im, o, R, t, score=1.0):
 
 
 R0 = _R([0.3, -0.2, 0.1])
-SCENE = {0: [(1, R0, [-30.0, 0.0, 500.0], 0.9), (2, _R([1.2, 0.4, 0.0]), [35.0, 5.0, 520.0], 0.8)],
-         1: [(1, _R([0.0, 0.5, 0.2]), [0.0, -20.0, 480.0], 0.7)]}
+SCENE = {
+    0: [(1, R0, [-30.0, 0.0, 500.0], 0.9), (2, _R([1.2, 0.4, 0.0]), [35.0, 5.0, 520.0], 0.8)],
+    1: [(1, _R([0.0, 0.5, 0.2]), [0.0, -20.0, 480.0], 0.7)],
+}
 
 
 # --------------------------------------------------------------------------------------------------- tests
@@ -148,8 +197,10 @@ def test_perfect_estimates_score_one_including_vsd(tmp_path):
 def test_known_errors_shift_and_symmetry_rotation(tmp_path):
     root = make_dataset(tmp_path / "ds", SCENE)
     (o1, R1, t1, _), (o2, R2, t2, _) = SCENE[0]
-    ests = [_est(0, 1, R1, np.add(t1, [6.0, 0.0, 8.0])),  # pure 10 mm shift
-            _est(0, 2, R2 @ _R([0, 0, 0.7]), t2)]  # spin about the cylinder's symmetry axis
+    ests = [
+        _est(0, 1, R1, np.add(t1, [6.0, 0.0, 8.0])),  # pure 10 mm shift
+        _est(0, 2, R2 @ _R([0, 0, 0.7]), t2),
+    ]  # spin about the cylinder's symmetry axis
     # image 1 has no estimate: a miss
     res = evaluate_detailed(root, "test", ests, vsd=False)
     rows = {(r.im_id, r.obj_id): r for r in res.rows}
@@ -161,7 +212,7 @@ def test_known_errors_shift_and_symmetry_rotation(tmp_path):
     assert rows[(1, 1)].errors is None
     per = res.report["per_object"]
     # obj 1: 10 mm vs d = 53.85 -> miss at 0.05d (2.7) and 0.1d (5.4), hit at 0.2d (10.8); one of 2 targets.
-    assert (per["1"]["add_0.05d"], per["1"]["add_0.1d"], per["1"]["add_0.2d"], per["1"]["add_0.5d"]) == (0, 0, .5, .5)
+    assert (per["1"]["add_0.05d"], per["1"]["add_0.1d"], per["1"]["add_0.2d"], per["1"]["add_0.5d"]) == (0, 0, 0.5, 0.5)
     assert per["2"]["add_0.05d"] == 1.0  # ADD-S of the spin is < 1 mm
     assert res.report["overall"]["add_0.2d"] == pytest.approx((0.5 + 1.0) / 2)  # mean over objects
     # MSSD recall over all 3 targets: obj 1 (10/53.85 = 0.186 d) at th 0.2..0.5 (7/10), obj 2 at all.
@@ -228,19 +279,58 @@ def test_cli_writes_report_errors_and_plots(tmp_path, capsys):
     res_csv = tmp_path / "m_ds-test.csv"
     write_results_csv(res_csv, [_est(0, 1, R, np.add(t, [0.0, 3.0, 4.0]), 0.7)])
     out, err_csv, plots = tmp_path / "REPORT.json", tmp_path / "ERRORS.csv", tmp_path / "plots"
-    rc = main(["eval", str(root), "--split", "test", "--results", str(res_csv), "--out", str(out),
-               "--errors", str(err_csv), "--plots", str(plots)])
+    rc = main(
+        [
+            "eval",
+            str(root),
+            "--split",
+            "test",
+            "--results",
+            str(res_csv),
+            "--out",
+            str(out),
+            "--errors",
+            str(err_csv),
+            "--plots",
+            str(plots),
+        ]
+    )
     assert rc == 0
     rep = json.loads(out.read_text())
-    for k in ("add_0.05d", "add_0.1d", "add_0.2d", "add_0.5d", "auc_add", "ar_mssd", "ar_mspd", "ar_vsd", "ar",
-              "re_median_deg", "te_median_mm", "n_targets"):
+    for k in (
+        "add_0.05d",
+        "add_0.1d",
+        "add_0.2d",
+        "add_0.5d",
+        "auc_add",
+        "ar_mssd",
+        "ar_mspd",
+        "ar_vsd",
+        "ar",
+        "re_median_deg",
+        "te_median_mm",
+        "n_targets",
+    ):
         assert k in rep["overall"] and k in rep["per_object"]["1"], k
     assert rep["overall"]["n_targets"] == 3
     assert 0.0 < rep["overall"]["ar_vsd"] < 1.0 / 3 + 1e-9  # one of three targets has an estimate
     with open(err_csv) as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "add", "adds", "re", "te", "proj", "mssd", "mspd",
-                             "gt_id", "est_id", "status"]
+    assert list(rows[0]) == [
+        "scene_id",
+        "im_id",
+        "obj_id",
+        "add",
+        "adds",
+        "re",
+        "te",
+        "proj",
+        "mssd",
+        "mspd",
+        "gt_id",
+        "est_id",
+        "status",
+    ]
     assert len(rows) == 3
     assert float(rows[0]["te"]) == pytest.approx(5.0) and rows[1]["add"] == "" and rows[2]["mspd"] == ""
     assert [(r["est_id"], r["status"]) for r in rows] == [("0", "matched"), ("", "unmatched"), ("", "unmatched")]
@@ -272,8 +362,10 @@ def test_auc_closed_forms():
 
 def test_ply_vertices_are_float64_as_written(tmp_path):
     p = tmp_path / "m.ply"
-    p.write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
-                 "element face 0\nproperty list uchar int vertex_indices\nend_header\n0.1 0.2 0.3\n1.5 -2 3e1\n")
+    p.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 0\nproperty list uchar int vertex_indices\nend_header\n0.1 0.2 0.3\n1.5 -2 3e1\n"
+    )
     v = read_ply_vertices(p)
     assert v.dtype == np.float64 and v[0, 0] == 0.1 and v[1, 2] == 30.0
 

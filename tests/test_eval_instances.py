@@ -1,6 +1,7 @@
 """Per-target errors (ERRORS.csv, the table's re/te medians, AUC) when an object appears more than once in an
 image: each target takes the estimate paired with it (BOP matching on ADD(-S) at 0.1d, then the leftover
 estimates greedily), never another instance's estimate; a target left without one is 'unmatched'."""
+
 import csv
 import math
 
@@ -67,7 +68,8 @@ def test_two_instances_each_target_gets_its_own_estimate(tmp_path, case, first):
         assert scope["n_targets"] == 2 and scope["n_with_estimate"] == 2 and scope["n_unmatched"] == 0
     # AUC of ADD(-S) follows the same pairing: mean of (100 - e) / 100 of the two paired errors.
     assert res.report["per_object"]["1"]["auc_add"] == pytest.approx(
-        np.mean([(100 - rows[g].errors["ad"]) / 100 for g in (0, 1)]))
+        np.mean([(100 - rows[g].errors["ad"]) / 100 for g in (0, 1)])
+    )
     # ERRORS.csv: one row per target, the same numbers.
     from scflow.eval import report as REP
 
@@ -116,12 +118,29 @@ def test_cli_errors_csv_with_two_instances(tmp_path, capsys):
     res_csv = tmp_path / "res.csv"
     write_results_csv(res_csv, [_est(0, 1, *eb, 0.9), _est(0, 1, *ea, 0.4)])
     out, err_csv = tmp_path / "REPORT.json", tmp_path / "errors.csv"
-    assert main(["eval", str(root), "--results", str(res_csv), "--out", str(out), "--errors", str(err_csv),
-                 "--vsd", "off"]) == 0
+    assert (
+        main(
+            ["eval", str(root), "--results", str(res_csv), "--out", str(out), "--errors", str(err_csv), "--vsd", "off"]
+        )
+        == 0
+    )
     with open(err_csv) as f:
         header = next(csv.reader(f))
-    assert header == ["scene_id", "im_id", "obj_id", "add", "adds", "re", "te", "proj", "mssd", "mspd",
-                      "gt_id", "est_id", "status"]
+    assert header == [
+        "scene_id",
+        "im_id",
+        "obj_id",
+        "add",
+        "adds",
+        "re",
+        "te",
+        "proj",
+        "mssd",
+        "mspd",
+        "gt_id",
+        "est_id",
+        "status",
+    ]
     rows = _csv_rows(err_csv)
     assert float(rows[0]["re"]) == pytest.approx(4.0, abs=1e-6) and float(rows[0]["te"]) == pytest.approx(8.0)
     assert float(rows[1]["re"]) == pytest.approx(2.0, abs=1e-6) and float(rows[1]["te"]) == pytest.approx(6.0)
@@ -135,19 +154,22 @@ def test_pairing_keeps_the_bop_match_then_hands_out_the_leftovers():
     # A (higher score): 0.12 d to GT0, 0.13 d to GT1 (no 0.1 d match); B: 0.02 d to GT0, 0.4 d to GT1.
     # Matching at 0.1 d: A none, B -> GT0. Leftover A -> GT1 (the only target left), not GT0.
     ad = np.array([[[0.12], [0.13]], [[0.02], [0.4]]])
-    g = bop19.TargetGroup(0, 0, 1, 2, [0, 1], np.array([True, True]), est_ids=[5, 3], scores=np.array([0.9, 0.5]),
-                          errors={"ad": ad})
+    g = bop19.TargetGroup(
+        0, 0, 1, 2, [0, 1], np.array([True, True]), est_ids=[5, 3], scores=np.array([0.9, 0.5]), errors={"ad": ad}
+    )
     pair, hit = bop19.pair_targets(g, "ad", 0.1, ad[:, :, 0])
     assert pair.tolist() == [1, 0] and hit.tolist() == [True, False]
     # An unthresholded greedy pass alone would have given A GT0 and B GT1 (0.4 d) instead.
     # More targets than estimates: the lowest-error one takes it, the other gets -1.
-    g1 = bop19.TargetGroup(0, 0, 1, 2, [0, 1], np.array([True, True]), est_ids=[0], scores=np.array([0.9]),
-                           errors={"ad": ad[:1]})
+    g1 = bop19.TargetGroup(
+        0, 0, 1, 2, [0, 1], np.array([True, True]), est_ids=[0], scores=np.array([0.9]), errors={"ad": ad[:1]}
+    )
     pair, hit = bop19.pair_targets(g1, "ad", 0.1, ad[:1, :, 0])
     assert pair.tolist() == [0, -1] and hit.tolist() == [False, False]
     # An invalid GT is never paired.
-    g2 = bop19.TargetGroup(0, 0, 1, 1, [0, 1], np.array([False, True]), est_ids=[0], scores=np.array([0.9]),
-                           errors={"ad": ad[:1]})
+    g2 = bop19.TargetGroup(
+        0, 0, 1, 1, [0, 1], np.array([False, True]), est_ids=[0], scores=np.array([0.9]), errors={"ad": ad[:1]}
+    )
     assert bop19.pair_targets(g2, "ad", 0.1, ad[:1, :, 0])[0].tolist() == [-1, 0]
     # No estimates at all.
     g3 = bop19.TargetGroup(0, 0, 1, 2, [0, 1], np.array([True, True]))

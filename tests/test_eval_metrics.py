@@ -1,4 +1,5 @@
 """First-principles checks of scflow.eval.metrics (pose errors) and scflow.eval.bop19 (matching, recalls)."""
+
 import math
 
 import numpy as np
@@ -30,8 +31,11 @@ def _pose(seed):
 def test_identity_gives_zero_everywhere():
     pts = _cloud()
     R, t = _pose(3)
-    syms = M.stack_symmetries(symmetry_transformations({"diameter": 100.0, "symmetries_continuous":
-                                                         [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}))
+    syms = M.stack_symmetries(
+        symmetry_transformations(
+            {"diameter": 100.0, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+        )
+    )
     assert M.add(R, t, R, t, pts) == 0.0
     assert M.adi(R, t, R, t, pts) == 0.0
     assert M.mssd(R, t, R, t, pts, syms) == 0.0
@@ -90,6 +94,7 @@ def _naive_mspd(Re, te_, Rg, tg, pts, syms):
     def prj(R, t):
         p = (pts @ R.T + t) @ K.T
         return p[:, :2] / p[:, 2:]
+
     pe = prj(Re, te_)
     return min(np.linalg.norm(pe - prj(Rg @ s["R"], (Rg @ s["t"]).ravel() + tg), axis=1).max() for s in syms)
 
@@ -99,8 +104,11 @@ def test_mssd_mspd_equal_the_toolkit_loop_with_discrete_and_continuous_symmetrie
     flip = np.eye(4)
     flip[:3, :3] = Rotation.from_rotvec([np.pi, 0, 0]).as_matrix()
     flip[2, 3] = 4.0
-    info = {"diameter": 100.0, "symmetries_discrete": [flip.ravel().tolist()],
-            "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1.0, 2.0, 0]}]}
+    info = {
+        "diameter": 100.0,
+        "symmetries_discrete": [flip.ravel().tolist()],
+        "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1.0, 2.0, 0]}],
+    }
     syms = symmetry_transformations(info)
     assert len(syms) == 2 * 315
     S = M.stack_symmetries(syms)
@@ -133,8 +141,9 @@ def test_rotation_about_continuous_symmetry_axis():
 
 def test_mssd_chunking_gives_the_same_result(monkeypatch):
     pts = _cylinder(300)
-    S = M.stack_symmetries(symmetry_transformations({"diameter": 1, "symmetries_continuous":
-                                                      [{"axis": [0, 1, 0], "offset": [0, 0, 0]}]}))
+    S = M.stack_symmetries(
+        symmetry_transformations({"diameter": 1, "symmetries_continuous": [{"axis": [0, 1, 0], "offset": [0, 0, 0]}]})
+    )
     Rg, tg = _pose(2)
     Re, te_ = Rotation.from_rotvec([0.2, 0.1, 0]).as_matrix() @ Rg, tg + 3
     full = M.mssd(Re, te_, Rg, tg, pts, S), M.mspd(Re, te_, Rg, tg, K, pts, S)
@@ -177,7 +186,7 @@ def test_pre_checks():
 # --------------------------------------------------------------------------------------------------- VSD
 def _box_depth(H=48, W=64, z=500.0, box=(10, 30, 12, 50)):
     d = np.zeros((H, W), np.float32)
-    d[box[0]:box[1], box[2]:box[3]] = z
+    d[box[0] : box[1], box[2] : box[3]] = z
     return d
 
 
@@ -218,7 +227,7 @@ def test_depth_to_dist_closed_form():
     dist = M.depth_to_dist(d, Kv)
     # pixel u = 0, 1, 2 -> x/z = -0.01, 0, 0.01
     assert dist[0, 1] == 200.0
-    assert dist[0, 0] == pytest.approx(200.0 * math.sqrt(1 + 0.01 ** 2), rel=1e-12)
+    assert dist[0, 0] == pytest.approx(200.0 * math.sqrt(1 + 0.01**2), rel=1e-12)
 
 
 # ------------------------------------------------------------------------------------------------ bop19
@@ -246,9 +255,17 @@ def test_top_estimates_stable_descending():
 
 def _group(errs, scores, valid=(True, True), obj=1):
     order = bop19.top_estimates(scores, len(scores))
-    return bop19.TargetGroup(0, 0, obj, 2, [0, 1], np.array(valid), est_ids=order,
-                             scores=np.array(scores)[order],
-                             errors={"e": np.array(errs, np.float64)[order][:, :, None]})
+    return bop19.TargetGroup(
+        0,
+        0,
+        obj,
+        2,
+        [0, 1],
+        np.array(valid),
+        est_ids=order,
+        scores=np.array(scores)[order],
+        errors={"e": np.array(errs, np.float64)[order][:, :, None]},
+    )
 
 
 def test_greedy_matching_two_instances_swapped_scores():
@@ -269,16 +286,27 @@ def test_greedy_matching_two_instances_swapped_scores():
 
 
 def test_multi_element_thresholds_need_every_element_lower():
-    g = bop19.TargetGroup(0, 0, 1, 1, [0], np.array([True]), est_ids=[0], scores=np.array([1.0]),
-                          errors={"rete": np.array([[[4.0, 60.0]]])})
+    g = bop19.TargetGroup(
+        0,
+        0,
+        1,
+        1,
+        [0],
+        np.array([True]),
+        est_ids=[0],
+        scores=np.array([1.0]),
+        errors={"rete": np.array([[[4.0, 60.0]]])},
+    )
     assert bop19.score([g], "rete", [5.0, 50.0]).tp == 0
     assert bop19.score([g], "rete", [5.0, 70.0]).tp == 1
 
 
 def test_organize_targets_last_duplicate_wins():
-    t = [{"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 1},
-         {"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 2},
-         {"scene_id": 1, "im_id": 5, "obj_id": 3, "inst_count": 1}]
+    t = [
+        {"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 1},
+        {"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 2},
+        {"scene_id": 1, "im_id": 5, "obj_id": 3, "inst_count": 1},
+    ]
     assert bop19.organize_targets(t) == {(1, 2): {3: 2}, (1, 5): {3: 1}}
 
 
@@ -286,9 +314,18 @@ def test_average_recalls_mean_over_thresholds():
     # One target per group; mssd error 0.12 -> correct at thresholds 0.15..0.5 (8 of 10);
     # mspd 12 px -> correct at 15..50 (8 of 10); vsd 0.3 at every tau -> th 0.35..0.5 (4 of 10).
     def grp(obj, mssd, mspd, vsd):
-        return bop19.TargetGroup(0, obj, obj, 1, [0], np.array([True]), est_ids=[0], scores=np.array([1.0]),
-                                 errors={"mssd": np.array([[[mssd]]]), "mspd": np.array([[[mspd]]]),
-                                         "vsd": np.full((1, 1, 10), vsd)})
+        return bop19.TargetGroup(
+            0,
+            obj,
+            obj,
+            1,
+            [0],
+            np.array([True]),
+            est_ids=[0],
+            scores=np.array([1.0]),
+            errors={"mssd": np.array([[[mssd]]]), "mspd": np.array([[[mspd]]]), "vsd": np.full((1, 1, 10), vsd)},
+        )
+
     groups = [grp(1, 0.12, 12.0, 0.3), grp(2, 9.0, 100.0, 1.0)]
     ar = bop19.average_recalls(groups)
     assert ar.ar_mssd == pytest.approx(0.4) and ar.obj_ar_mssd == {1: pytest.approx(0.8), 2: 0.0}

@@ -1,15 +1,27 @@
 """The differentiable Gauss-Newton pose layer (pose="gn"): Jacobians against autograd, exact recovery of a
 known pose from exact correspondences, robustness, gradients, and its wiring into SCFlow."""
+
 import math
 
 import torch
 
 from scflow.config import get_preset
-from scflow.geometry import (axis_angle_to_matrix, depth_to_object_points, geodesic_angle, make_pose,
-                             pose_induced_flow, project, transform_points)
+from scflow.geometry import (
+    axis_angle_to_matrix,
+    depth_to_object_points,
+    geodesic_angle,
+    make_pose,
+    project,
+    transform_points,
+)
 from scflow.model import SCFlow
-from scflow.model.gauss_newton import (cell_correspondences, cell_targets, gauss_newton_pose,
-                                       pose_residual_jacobian, projection_jacobian)
+from scflow.model.gauss_newton import (
+    cell_correspondences,
+    cell_targets,
+    gauss_newton_pose,
+    pose_residual_jacobian,
+    projection_jacobian,
+)
 from scflow.model.scflow import cell_centre_points, low_res_pose_flow
 
 
@@ -99,8 +111,9 @@ def test_gradients_reach_targets_and_weights():
     X, T_true, T0, K, target = _problem(B=1, N=12)
     tgt = (target + torch.randn_like(target)).requires_grad_(True)
     w = torch.rand(1, 12, dtype=X.dtype).add(0.5).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda a, b: gauss_newton_pose(T0, X, a, b, K, steps=2, huber_px=0.0),
-                                    (tgt, w), atol=1e-5)
+    assert torch.autograd.gradcheck(
+        lambda a, b: gauss_newton_pose(T0, X, a, b, K, steps=2, huber_px=0.0), (tgt, w), atol=1e-5
+    )
 
 
 def test_flow_targets_order_matches_cell_centre_points():
@@ -108,16 +121,19 @@ def test_flow_targets_order_matches_cell_centre_points():
     S = 64
     B = 2
     K = torch.tensor([[3.0 * S, 0, S / 2 - 0.5], [0, 3.0 * S, S / 2 - 0.5], [0, 0, 1]]).repeat(B, 1, 1)
-    v, u = torch.meshgrid(torch.arange(S, dtype=torch.float32), torch.arange(S, dtype=torch.float32),
-                          indexing="ij")
-    depth = (600.0 + 0.2 * (u - 30) + 0.1 * (v - 30)) * (((u - 31) ** 2 + (v - 33) ** 2) < 22 ** 2)
+    v, u = torch.meshgrid(torch.arange(S, dtype=torch.float32), torch.arange(S, dtype=torch.float32), indexing="ij")
+    depth = (600.0 + 0.2 * (u - 30) + 0.1 * (v - 30)) * (((u - 31) ** 2 + (v - 33) ** 2) < 22**2)
     depth = depth[None].repeat(B, 1, 1)
-    T0 = make_pose(axis_angle_to_matrix(torch.tensor([[0.3, -0.2, 0.1]])).repeat(B, 1, 1),
-                   torch.tensor([0.0, 0.0, 600.0]).repeat(B, 1))
+    T0 = make_pose(
+        axis_angle_to_matrix(torch.tensor([[0.3, -0.2, 0.1]])).repeat(B, 1, 1),
+        torch.tensor([0.0, 0.0, 600.0]).repeat(B, 1),
+    )
     X = depth_to_object_points(depth, K, T0)
     Xc, vc, uv = cell_centre_points(X, depth > 0)
-    T_t = make_pose(axis_angle_to_matrix(torch.tensor([[0.03, 0.05, -0.02]])) @ T0[:, :3, :3],
-                    T0[:, :3, 3] + torch.tensor([3.0, -2.0, 15.0]))
+    T_t = make_pose(
+        axis_angle_to_matrix(torch.tensor([[0.03, 0.05, -0.02]])) @ T0[:, :3, :3],
+        T0[:, :3, 3] + torch.tensor([3.0, -2.0, 15.0]),
+    )
     flow = low_res_pose_flow(Xc, vc, uv, K, T_t, S // 8)
     Xg, coeff, base = cell_correspondences(Xc, vc, uv)
     T = gauss_newton_pose(T0, Xg, cell_targets(base, flow), coeff.sum(2), K, steps=5, coeff=coeff)
@@ -133,9 +149,8 @@ def test_gn_variant_in_the_model_learns_through_the_flow():
     assert net.pose_head is None
     S, B = cfg.crop_size, 2
     K = torch.tensor([[3.0 * S, 0, S / 2 - 0.5], [0, 3.0 * S, S / 2 - 0.5], [0, 0, 1]]).repeat(B, 1, 1)
-    v, u = torch.meshgrid(torch.arange(S, dtype=torch.float32), torch.arange(S, dtype=torch.float32),
-                          indexing="ij")
-    depth = (600.0 * (((u - 31) ** 2 + (v - 33) ** 2) < 22 ** 2))[None].repeat(B, 1, 1)
+    v, u = torch.meshgrid(torch.arange(S, dtype=torch.float32), torch.arange(S, dtype=torch.float32), indexing="ij")
+    depth = (600.0 * (((u - 31) ** 2 + (v - 33) ** 2) < 22**2))[None].repeat(B, 1, 1)
     T0 = make_pose(torch.eye(3).repeat(B, 1, 1), torch.tensor([0.0, 0.0, 600.0]).repeat(B, 1))
     real, render = torch.rand(B, 3, S, S), torch.rand(B, 3, S, S)
     out = net(real, render, depth, K, T0, torch.zeros(B, dtype=torch.long))

@@ -1,4 +1,5 @@
 """Closed-form checks of scflow.geometry (poses, rotations, projection, flows, pose update, perturbation)."""
+
 import math
 
 import numpy as np
@@ -29,8 +30,9 @@ def _orth_err(R):
 def test_pose_inverse_compose_transform():
     R, t = _rand_R(5), torch.randn(5, 3, dtype=torch.float64) * 100
     T = G.make_pose(R, t)
-    assert torch.allclose(G.pose_compose(T, G.pose_inverse(T)), torch.eye(4, dtype=torch.float64).expand(5, 4, 4),
-                          atol=1e-12)
+    assert torch.allclose(
+        G.pose_compose(T, G.pose_inverse(T)), torch.eye(4, dtype=torch.float64).expand(5, 4, 4), atol=1e-12
+    )
     X = torch.randn(5, 7, 3, dtype=torch.float64)
     ref = torch.einsum("bij,bnj->bni", R, X) + t[:, None]
     assert torch.allclose(G.transform_points(T, X), ref, atol=1e-12)
@@ -59,17 +61,21 @@ def test_rot6d_round_trip_and_reference(dtype):
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_rot6d_degenerate_inputs_finite(dtype):
     big = 1e30 if dtype == torch.float32 else 1e300
-    x = torch.tensor([
-        [0, 0, 0, 0, 0, 0],                # all zero
-        [1, 2, 3, 2, 4, 6],                # parallel columns
-        [1, 2, 3, -1, -2, -3],             # anti-parallel
-        [0, 0, 0, 0, 1, 0],                # zero first column
-        [1, 0, 0, 0, 0, 0],                # zero second column
-        [big, big, -big, big, 0, big],     # huge (squares overflow)
-        [1e-30, 0, 0, 0, 1e-30, 0],        # tiny
-        [1, 1e-9, 0, 1, 0, 0],             # nearly parallel
-        [float("nan"), 1, 0, 0, 1, 0],     # NaN
-    ], dtype=dtype, requires_grad=True)
+    x = torch.tensor(
+        [
+            [0, 0, 0, 0, 0, 0],  # all zero
+            [1, 2, 3, 2, 4, 6],  # parallel columns
+            [1, 2, 3, -1, -2, -3],  # anti-parallel
+            [0, 0, 0, 0, 1, 0],  # zero first column
+            [1, 0, 0, 0, 0, 0],  # zero second column
+            [big, big, -big, big, 0, big],  # huge (squares overflow)
+            [1e-30, 0, 0, 0, 1e-30, 0],  # tiny
+            [1, 1e-9, 0, 1, 0, 0],  # nearly parallel
+            [float("nan"), 1, 0, 0, 1, 0],  # NaN
+        ],
+        dtype=dtype,
+        requires_grad=True,
+    )
     R = G.rot6d_to_matrix(x)
     assert torch.isfinite(R).all()
     orth, det = _orth_err(R.detach())
@@ -92,7 +98,7 @@ def test_rot6d_gradcheck():
 def test_axis_angle_round_trip_including_0_and_pi(dtype):
     axes = torch.nn.functional.normalize(torch.randn(6, 3, dtype=torch.float64), dim=-1)
     angles = torch.tensor([0.0, 1e-7, 1e-3, 1.0, 3.0, math.pi - 1e-5], dtype=torch.float64)
-    v = (axes * angles[:, None])
+    v = axes * angles[:, None]
     R = G.axis_angle_to_matrix(v.to(dtype))
     ref = torch.as_tensor(Rotation.from_rotvec(v.numpy()).as_matrix(), dtype=dtype)
     tol = 2e-6 if dtype == torch.float32 else 1e-12
@@ -150,10 +156,10 @@ def test_random_rotation_uniform_and_reproducible():
     R = G.random_rotation(20000, g, dtype=torch.float64)
     orth, det = _orth_err(R)
     assert orth < 1e-12 and det < 1e-12
-    assert R.mean(0).abs().max() < 0.02                     # Haar measure: E[R] = 0
+    assert R.mean(0).abs().max() < 0.02  # Haar measure: E[R] = 0
     ang = G.geodesic_angle(R, torch.eye(3, dtype=torch.float64).expand_as(R))
     frac = (ang < math.pi / 2).double().mean().item()
-    assert abs(frac - (math.pi / 2 - 1) / math.pi) < 0.01   # CDF (theta - sin theta)/pi
+    assert abs(frac - (math.pi / 2 - 1) / math.pi) < 0.01  # CDF (theta - sin theta)/pi
     R2 = G.random_rotation(3, torch.Generator().manual_seed(7))
     R3 = G.random_rotation(3, torch.Generator().manual_seed(7))
     assert torch.equal(R2, R3) and R2.dtype == torch.float32
@@ -176,7 +182,7 @@ def _plane_depth(H, W, K, T, n=(0.0, 0.0, 1.0), d=0.0):
     """Analytic depth of the model plane n.X = d seen at pose T (B,4,4) by K (B,3,3) -> (B,H,W)."""
     n = torch.tensor(n, dtype=K.dtype)
     R, t = T[:, :3, :3], T[:, :3, 3]
-    nc = R @ n                                        # (B,3)
+    nc = R @ n  # (B,3)
     dc = d + (nc * t).sum(-1)
     uv = G.pixel_grid(H, W, dtype=K.dtype).reshape(1, -1, 2).expand(T.shape[0], -1, -1)
     rays = torch.cat([uv, torch.ones_like(uv[..., :1])], -1) @ torch.linalg.inv(K).transpose(-1, -2)
@@ -190,7 +196,7 @@ def test_identity_pose_gives_zero_flow_and_object_points(dtype):
     K = _K(dtype, B=2)
     T = G.make_pose(_rand_R(2, dtype=dtype), torch.tensor([[10, -5, 700.0], [0, 3, 500]], dtype=dtype))
     depth = _plane_depth(H, W, K.double(), T.double(), n=(0.2, 0.1, 1.0), d=5.0).to(dtype)
-    depth[:, :4] = 0                                  # background rows
+    depth[:, :4] = 0  # background rows
     X = G.depth_to_object_points(depth, K, T)
     assert (X[:, :4] == 0).all()
     plane = X[:, 4:] @ torch.tensor([0.2, 0.1, 1.0], dtype=dtype)
@@ -222,7 +228,10 @@ def test_flow_composition_through_intermediate_render():
     # a tilted plane that faces the camera: its normal maps to +z in the camera frame
     Rn = torch.as_tensor(Rotation.align_vectors([[0, 0, 1]], [n])[0].as_matrix())[None]
     T0 = G.make_pose(Rn, torch.tensor([[0, 0, 600.0]], dtype=torch.float64))
-    small = lambda v: G.axis_angle_to_matrix(torch.tensor([v], dtype=torch.float64))
+
+    def small(v):
+        return G.axis_angle_to_matrix(torch.tensor([v], dtype=torch.float64))
+
     T1 = G.make_pose(small([0.03, -0.02, 0.05]) @ Rn, torch.tensor([[5, -4, 620.0]], dtype=torch.float64))
     T2 = G.make_pose(small([-0.02, 0.04, -0.03]) @ Rn, torch.tensor([[-6, 3, 580.0]], dtype=torch.float64))
     d0, d1 = _plane_depth(H, W, K, T0, n, d), _plane_depth(H, W, K, T1, n, d)
@@ -233,7 +242,7 @@ def test_flow_composition_through_intermediate_render():
     tgt = G.pixel_grid(H, W, dtype=torch.float64) + f01[0].permute(1, 2, 0)
     grid = ((tgt + 0.5) / torch.tensor([W, H], dtype=torch.float64) * 2 - 1)[None]
     f12_at = torch.nn.functional.grid_sample(f12, grid, mode="bilinear", align_corners=False)
-    inside = ((tgt[..., 0] >= 0) & (tgt[..., 0] <= W - 1) & (tgt[..., 1] >= 0) & (tgt[..., 1] <= H - 1))
+    inside = (tgt[..., 0] >= 0) & (tgt[..., 0] <= W - 1) & (tgt[..., 1] >= 0) & (tgt[..., 1] <= H - 1)
     assert inside.float().mean() > 0.7
     err = (f01 + f12_at - f02)[0].permute(1, 2, 0)[inside].norm(dim=-1)
     assert err.max() < 5e-3, err.max()
@@ -242,16 +251,16 @@ def test_flow_composition_through_intermediate_render():
 def test_gt_flow_drops_occluded_targets():
     H, W, z = 20, 30, 500.0
     K = _K(fx=500, fy=500, cx=14.5, cy=9.5)
-    I = torch.eye(3, dtype=torch.float64)[None]
-    T0 = G.make_pose(I, torch.tensor([[0, 0, z]], dtype=torch.float64))
-    Tg = G.make_pose(I, torch.tensor([[5 * z / 500, 0, z]], dtype=torch.float64))   # exactly +5 px
+    eye = torch.eye(3, dtype=torch.float64)[None]
+    T0 = G.make_pose(eye, torch.tensor([[0, 0, z]], dtype=torch.float64))
+    Tg = G.make_pose(eye, torch.tensor([[5 * z / 500, 0, z]], dtype=torch.float64))  # exactly +5 px
     depth = torch.full((1, H, W), z, dtype=torch.float64)
-    depth[:, :3] = 0                                                                 # background
+    depth[:, :3] = 0  # background
     visib = torch.ones(1, H, W, dtype=torch.bool)
-    visib[:, :, 12:16] = False                                                       # occluder columns
+    visib[:, :, 12:16] = False  # occluder columns
     flow, valid = G.gt_flow(depth, K, T0, Tg, visib)
     u = torch.arange(W)
-    tgt_ok = ((u + 5 < W) & ~((u + 5 >= 12) & (u + 5 < 16)))
+    tgt_ok = (u + 5 < W) & ~((u + 5 >= 12) & (u + 5 < 16))
     expected = (depth > 0) & tgt_ok[None, None, :]
     assert torch.equal(valid, expected)
     assert torch.allclose(flow[:, 0][valid], torch.full_like(flow[:, 0][valid], 5.0), atol=1e-9)
@@ -259,7 +268,7 @@ def test_gt_flow_drops_occluded_targets():
     # source pixels inside the occluder whose target is visible are kept
     assert valid[0, 10, 12] and not valid[0, 10, 8]
     # soft mask: a target half-covered (0.5 < 0.9) is dropped; max_flow filters everything at 4 px
-    Tg2 = G.make_pose(I, torch.tensor([[5.5 * z / 500, 0, z]], dtype=torch.float64))
+    Tg2 = G.make_pose(eye, torch.tensor([[5.5 * z / 500, 0, z]], dtype=torch.float64))
     _, valid2 = G.gt_flow(depth, K, T0, Tg2, visib.double())
     assert not valid2[0, 10, 6] and valid2[0, 10, 2] and not valid2[0, 10, 10]
     _, valid3 = G.gt_flow(depth, K, T0, Tg, visib, max_flow=4.0)
@@ -277,8 +286,11 @@ def test_translation_update_closed_form_and_inverse():
     tp = torch.randn(50, 3, dtype=torch.float64) * 40 + torch.tensor([0, 0, 700.0], dtype=torch.float64)
     dd = G.translation_update_target(tp, t_gt)
     assert torch.allclose(G.apply_translation_update(tp, dd), t_gt, atol=1e-9)
-    assert torch.allclose(G.translation_update_target(tp, G.apply_translation_update(tp, d[:1].expand(50, 3))),
-                          d[:1].expand(50, 3), atol=1e-12)
+    assert torch.allclose(
+        G.translation_update_target(tp, G.apply_translation_update(tp, d[:1].expand(50, 3))),
+        d[:1].expand(50, 3),
+        atol=1e-12,
+    )
     # detach_z: x, y get no gradient through z
     dg = torch.zeros(1, 3, dtype=torch.float64, requires_grad=True)
     G.apply_translation_update(t_prev[:1], dg)[0, 0].backward()
@@ -331,12 +343,15 @@ def test_perturb_pose_add_rejection():
     assert add.max() <= 30.0 + 1e-9
     free = G.perturb_pose(T, generator=torch.Generator().manual_seed(2))
     add_free = (G.transform_points(free, pts) - G.transform_points(T, pts)).norm(dim=-1).mean(-1)
-    assert (add_free > 30).float().mean() > 0.2    # the constraint actually rejected something
+    assert (add_free > 30).float().mean() > 0.2  # the constraint actually rejected something
 
 
 def test_add_pose_noise_exact_magnitudes():
     T = G.make_pose(_rand_R(20, seed=2), torch.tensor([5, 5, 600.0], dtype=torch.float64).expand(20, 3))
     P = G.add_pose_noise(T, rot_deg=20.0, trans_mm=30.0, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(G.geodesic_angle(P[:, :3, :3], T[:, :3, :3]),
-                          torch.full((20,), math.radians(20), dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(
+        G.geodesic_angle(P[:, :3, :3], T[:, :3, :3]),
+        torch.full((20,), math.radians(20), dtype=torch.float64),
+        atol=1e-9,
+    )
     assert torch.allclose((P[:, :3, 3] - T[:, :3, 3]).norm(dim=-1), torch.full((20,), 30.0, dtype=torch.float64))

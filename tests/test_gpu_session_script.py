@@ -1,5 +1,6 @@
 """benchmarks/gpu_session: the prepared GPU run must at least parse, and every scflow flag it passes must
 exist (a typo would waste the session's only device call). The full SMOKE=1 run is in its README."""
+
 import re
 import shlex
 import subprocess

@@ -1,4 +1,5 @@
 """scflow.hardware: /proc/cpuinfo parsing (model name, bf16 flags) on fabricated files, and describe()'s keys."""
+
 from __future__ import annotations
 
 import json
@@ -26,6 +27,7 @@ def fake_cpuinfo(tmp_path, monkeypatch):
         p.write_text(CPUINFO.format(extra=extra) if text is None else text)
         monkeypatch.setattr(hardware, "CPUINFO", p)
         return p
+
     return make
 
 
@@ -34,8 +36,10 @@ def test_cpu_model_is_the_first_model_name(fake_cpuinfo):
     assert hardware.cpu_model() == "Example CPU @ 3.00GHz"
 
 
-@pytest.mark.parametrize("extra, want", [("", False), (" avx512_bf16", True), (" amx_bf16 amx_tile", True),
-                                         (" avx512_bf16x", False), (" amx_tile", False)])
+@pytest.mark.parametrize(
+    "extra, want",
+    [("", False), (" avx512_bf16", True), (" amx_bf16 amx_tile", True), (" avx512_bf16x", False), (" amx_tile", False)],
+)
 def test_bf16_needs_the_exact_flag(fake_cpuinfo, extra, want):
     fake_cpuinfo(extra)
     assert hardware.cpu_has_bf16() is want
@@ -62,8 +66,19 @@ def test_describe_keys_and_values(fake_cpuinfo):
 
     fake_cpuinfo()
     d = hardware.describe("cpu")
-    assert set(d) == {"cpu", "cpu_count", "torch_threads", "torch", "cuda", "gpu", "python", "platform", "numpy",
-                      "opencv", "load_average"}
+    assert set(d) == {
+        "cpu",
+        "cpu_count",
+        "torch_threads",
+        "torch",
+        "cuda",
+        "gpu",
+        "python",
+        "platform",
+        "numpy",
+        "opencv",
+        "load_average",
+    }
     assert d["cpu"] == "Example CPU @ 3.00GHz" and d["cpu_count"] == os.cpu_count()
     assert d["torch_threads"] == torch.get_num_threads() and d["torch"] == torch.__version__
     assert d["numpy"] == np.__version__ and d["gpu"] is None  # a CPU device has no GPU name

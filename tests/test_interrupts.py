@@ -6,6 +6,7 @@
 - train + SIGKILL at a random step (checkpoint every step), then --resume: the same final weights (CPU,
   fixed seed, within 1e-6) as an uninterrupted run.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -38,8 +39,13 @@ class Proc:
     """`python -m scflow ARGS` with stderr collected by a thread (tqdm writes progress there)."""
 
     def __init__(self, *args, new_session: bool = False):
-        self.p = subprocess.Popen([sys.executable, "-m", "scflow", *map(str, args)], stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, env=_env(), start_new_session=new_session)
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "scflow", *map(str, args)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            env=_env(),
+            start_new_session=new_session,
+        )
         self.err = b""
         self._t = threading.Thread(target=self._pump, daemon=True)
         self._t.start()
@@ -72,8 +78,11 @@ def _temp_files(root: Path) -> list[Path]:
 
 
 def _tree(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 # ------------------------------------------------------------------------------------------ refine
@@ -122,8 +131,22 @@ def test_refine_interrupted_keeps_previous_output(refine_setup, tmp_path, sig):
     out = tmp_path / "refined.csv"
     previous = "scene_id,im_id,obj_id,score,R,t,time\n1,0,1,0.9,1 0 0 0 1 0 0 0 1,0 0 600,0.1\n"
     out.write_text(previous)
-    p = Proc("refine", ds, "--init", init, "--out", out, "--checkpoint", ckpt, "--device", "cpu",
-             "--batch-size", "1", "--iters", "2")
+    p = Proc(
+        "refine",
+        ds,
+        "--init",
+        init,
+        "--out",
+        out,
+        "--checkpoint",
+        ckpt,
+        "--device",
+        "cpu",
+        "--batch-size",
+        "1",
+        "--iters",
+        "2",
+    )
     n_rows = 48
 
     def progress() -> int:
@@ -141,8 +164,22 @@ def test_refine_interrupted_keeps_previous_output(refine_setup, tmp_path, sig):
     assert _temp_files(tmp_path) == []
     # Without a previous file an interruption leaves nothing at all.
     out2 = tmp_path / "new" / "refined.csv"
-    p = Proc("refine", ds, "--init", init, "--out", out2, "--checkpoint", ckpt, "--device", "cpu",
-             "--batch-size", "1", "--iters", "2")
+    p = Proc(
+        "refine",
+        ds,
+        "--init",
+        init,
+        "--out",
+        out2,
+        "--checkpoint",
+        ckpt,
+        "--device",
+        "cpu",
+        "--batch-size",
+        "1",
+        "--iters",
+        "2",
+    )
     p.wait_for(lambda: progress() >= 1, what="refine progress")
     p.p.send_signal(sig)
     assert p.finish() == want_rc
@@ -170,9 +207,28 @@ def test_synth_interrupted_then_resumed_gives_the_same_bytes(block_models, synth
 
     out = tmp_path / "ds"
     rgb = out / "train" / "000000" / "rgb"
-    p = Proc("synth", "--models", block_models, "--out", out, "--split", "train", "--images", SYNTH["n_images"],
-             "--seed", SYNTH["seed"], "--objects-per-image", "1-2", "--width", SYNTH["width"],
-             "--height", SYNTH["height"], "--backend", "gl", "--no-progress")
+    p = Proc(
+        "synth",
+        "--models",
+        block_models,
+        "--out",
+        out,
+        "--split",
+        "train",
+        "--images",
+        SYNTH["n_images"],
+        "--seed",
+        SYNTH["seed"],
+        "--objects-per-image",
+        "1-2",
+        "--width",
+        SYNTH["width"],
+        "--height",
+        SYNTH["height"],
+        "--backend",
+        "gl",
+        "--no-progress",
+    )
     p.wait_for(lambda: rgb.is_dir() and len(list(rgb.glob("*.png"))) >= 4, what="4 synth images")
     p.p.send_signal(sig)
     rc = p.finish()
@@ -198,8 +254,9 @@ def train_data(tmp_path_factory, block_models):
     from scflow.synth import synthesize
 
     out = tmp_path_factory.mktemp("train_data") / "ds"
-    synthesize(block_models, out, "train", n_images=16, seed=0, objects_per_image=(1, 2), width=320, height=240,
-               progress=False)
+    synthesize(
+        block_models, out, "train", n_images=16, seed=0, objects_per_image=(1, 2), width=320, height=240, progress=False
+    )
     return out
 
 
@@ -212,8 +269,26 @@ def test_train_sigkilled_at_random_step_resumes_to_the_same_weights(train_data, 
     from scflow.cli import main
     from scflow.train import TrainOptions, train
 
-    args = ["train", "--data", train_data, "--config", "tiny", "--steps", STEPS, "--batch-size", 2, "--seed", 4,
-            "--renderer", "torch", "--no-progress", "--checkpoint-every", 1, "--log-every", 1]
+    args = [
+        "train",
+        "--data",
+        train_data,
+        "--config",
+        "tiny",
+        "--steps",
+        STEPS,
+        "--batch-size",
+        2,
+        "--seed",
+        4,
+        "--renderer",
+        "torch",
+        "--no-progress",
+        "--checkpoint-every",
+        1,
+        "--log-every",
+        1,
+    ]
     kill_at = random.Random().randint(1, STEPS // 2)  # after >= 1 checkpoint, well before the end
     run = tmp_path / "killed"
     p = Proc(*args, "--out", run)
@@ -231,8 +306,20 @@ def test_train_sigkilled_at_random_step_resumes_to_the_same_weights(train_data, 
     assert kill_at <= killed_at < STEPS, f"killed at step {killed_at} (target {kill_at})"
 
     assert main([*map(str, args), "--out", str(run), "--resume"]) == 0
-    train(TrainOptions(data=[str(train_data)], out=str(tmp_path / "ref"), config="tiny", steps=STEPS, batch_size=2,
-                       seed=4, renderer="torch", progress=False, checkpoint_every=1, log_every=1))
+    train(
+        TrainOptions(
+            data=[str(train_data)],
+            out=str(tmp_path / "ref"),
+            config="tiny",
+            steps=STEPS,
+            batch_size=2,
+            seed=4,
+            renderer="torch",
+            progress=False,
+            checkpoint_every=1,
+            log_every=1,
+        )
+    )
     wa, wb = load_file(weights_file(tmp_path / "ref" / "last")), load_file(weights_file(run / "last"))
     assert wa.keys() == wb.keys()
     diff = max(float((wa[k].double() - wb[k].double()).abs().max()) for k in wa)

@@ -1,4 +1,5 @@
 """Losses against hand computations."""
+
 import math
 
 import pytest
@@ -6,8 +7,16 @@ import torch
 
 from scflow.config import TrainConfig
 from scflow.geometry import axis_angle_to_matrix, make_pose
-from scflow.losses import (disentangled_pose_loss, flow_loss, mask_loss, point_match_distance, pose_point_loss,
-                           sequence_loss, sequence_weights, visibility_target)
+from scflow.losses import (
+    disentangled_pose_loss,
+    flow_loss,
+    mask_loss,
+    point_match_distance,
+    pose_point_loss,
+    sequence_loss,
+    sequence_weights,
+    visibility_target,
+)
 
 
 def _pose(R=None, t=(0.0, 0.0, 800.0), B=1):
@@ -24,8 +33,7 @@ def test_pure_shift_gives_shift_over_diameter():
     # L1 of a shift along one axis is the same; along (6, 8, 0) L2 = 10, L1 = 14.
     T_pr2 = _pose(t=(6.0, 8.0, 800.0))
     assert pose_point_loss(T_pr2, T_gt, pts, torch.tensor([100.0])).item() == pytest.approx(0.1, abs=1e-5)
-    assert pose_point_loss(T_pr2, T_gt, pts, torch.tensor([100.0]), norm="l1").item() == pytest.approx(
-        0.14, abs=1e-5)
+    assert pose_point_loss(T_pr2, T_gt, pts, torch.tensor([100.0]), norm="l1").item() == pytest.approx(0.14, abs=1e-5)
     assert pose_point_loss(T_pr2, T_gt, pts, None).item() == pytest.approx(10.0, abs=1e-3)
 
 
@@ -124,8 +132,17 @@ def test_sequence_weights_and_loss_by_hand():
     render = torch.ones(B, S, S, dtype=torch.bool)
     masks = [torch.full((B, 1, S, S), v) for v in (0.5, 0.75, 1.0)]  # mask losses 0.5, 0.25, 0
     cfg = TrainConfig(gamma=0.8, w_pose=10.0, w_flow=0.1, w_mask=10.0)
-    total, comps = sequence_loss({"poses": poses, "flows": flows, "masks": masks}, T_gt, pts,
-                                 torch.tensor([100.0]), None, flow_gt, valid, render, cfg)
+    total, comps = sequence_loss(
+        {"poses": poses, "flows": flows, "masks": masks},
+        T_gt,
+        pts,
+        torch.tensor([100.0]),
+        None,
+        flow_gt,
+        valid,
+        render,
+        cfg,
+    )
     w = [0.64, 0.8, 1.0]
     lp, lf, lm = [0.3, 0.2, 0.1], [3.0, 2.0, 1.0], [0.5, 0.25, 0.0]
     want = sum(w[k] * (10 * lp[k] + 0.1 * lf[k] + 10 * lm[k]) for k in range(3))
@@ -133,8 +150,9 @@ def test_sequence_weights_and_loss_by_hand():
     assert comps["pose"].item() == pytest.approx(sum(w[k] * lp[k] for k in range(3)), rel=1e-5)
     assert comps["flow_last"].item() == pytest.approx(1.0)
     # Without poses (PnP variants in training) and masks only the flow term remains.
-    total2, comps2 = sequence_loss({"poses": [], "flows": flows, "masks": []}, T_gt, pts,
-                                   torch.tensor([100.0]), None, flow_gt, valid, render, cfg)
+    total2, comps2 = sequence_loss(
+        {"poses": [], "flows": flows, "masks": []}, T_gt, pts, torch.tensor([100.0]), None, flow_gt, valid, render, cfg
+    )
     assert total2.item() == pytest.approx(sum(w[k] * 0.1 * lf[k] for k in range(3)), rel=1e-5)
     assert comps2["pose"].item() == 0.0
 
@@ -145,8 +163,16 @@ def test_sequence_loss_gradient_reaches_pose():
     T = make_pose(torch.eye(3)[None], t)
     S = 4
     out = {"poses": [T], "flows": [torch.zeros(1, 2, S, S)], "masks": []}
-    total, _ = sequence_loss(out, _pose(), pts, torch.tensor([100.0]), None, torch.zeros(1, 2, S, S),
-                             torch.ones(1, S, S, dtype=torch.bool), torch.ones(1, S, S, dtype=torch.bool))
+    total, _ = sequence_loss(
+        out,
+        _pose(),
+        pts,
+        torch.tensor([100.0]),
+        None,
+        torch.zeros(1, 2, S, S),
+        torch.ones(1, S, S, dtype=torch.bool),
+        torch.ones(1, S, S, dtype=torch.bool),
+    )
     total.backward()
     # d/dx of 10 * |x| / 100 at x = 5 is 0.1
     assert t.grad[0, 0].item() == pytest.approx(0.1, rel=1e-4)
@@ -187,12 +213,15 @@ def test_disentangled_l1_by_hand():
     # points on a circle costs mean |dx| + |dy| = r * mean(|cos p - cos(p+a)| + |sin p - sin(p+a)|).
     pts = torch.randn(1, 100, 3) * 10
     T_gt = _pose(t=(0.0, 0.0, 1000.0))
-    assert disentangled_pose_loss(_pose(t=(0.0, 0.0, 1030.0)), T_gt, pts, None, norm="l1").item() == \
-        pytest.approx(30.0, rel=1e-5)
-    assert disentangled_pose_loss(_pose(t=(6.0, 8.0, 1000.0)), T_gt, pts, None, norm="l1").item() == \
-        pytest.approx(14.0, rel=1e-5)
-    assert disentangled_pose_loss(_pose(t=(6.0, 8.0, 1000.0)), T_gt, pts, None, norm="l2").item() == \
-        pytest.approx(10.0, rel=1e-5)
+    assert disentangled_pose_loss(_pose(t=(0.0, 0.0, 1030.0)), T_gt, pts, None, norm="l1").item() == pytest.approx(
+        30.0, rel=1e-5
+    )
+    assert disentangled_pose_loss(_pose(t=(6.0, 8.0, 1000.0)), T_gt, pts, None, norm="l1").item() == pytest.approx(
+        14.0, rel=1e-5
+    )
+    assert disentangled_pose_loss(_pose(t=(6.0, 8.0, 1000.0)), T_gt, pts, None, norm="l2").item() == pytest.approx(
+        10.0, rel=1e-5
+    )
     a, r = math.radians(20), 50.0
     phi = torch.linspace(0, 2 * math.pi, 721)[:-1]
     circle = torch.stack([r * torch.cos(phi), r * torch.sin(phi), torch.zeros_like(phi)], -1)[None]

@@ -1,4 +1,5 @@
 """mesh.load_mesh / save_ply / validate_mesh on small meshes built here and on pybullet_data meshes."""
+
 from __future__ import annotations
 
 import struct
@@ -22,8 +23,10 @@ def _ascii_ply(path, verts, faces, extra_header="", vprops="", vextra=None, face
     lines += [ln for ln in vprops.split("\n") if ln]
     lines += [f"element face {len(face_lists or faces)}", "property list uchar int vertex_indices", "end_header"]
     for i, v in enumerate(verts):
-        lines.append(" ".join(str(x) for x in v) + ("" if vextra is None else " " + " ".join(str(x) for x in vextra[i])))
-    for f in (face_lists or faces):
+        lines.append(
+            " ".join(str(x) for x in v) + ("" if vextra is None else " " + " ".join(str(x) for x in vextra[i]))
+        )
+    for f in face_lists or faces:
         lines.append(f"{len(f)} " + " ".join(str(i) for i in f))
     path.write_text("\n".join(lines) + "\n")
 
@@ -97,15 +100,23 @@ def test_texture_file_comment_and_face_texcoords(tmp_path):
     verts = [[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]]
     faces = [[0, 1, 2], [0, 1, 3]]
     uv = [[0, 0], [1, 0], [0, 1], [1, 1]]
-    _ascii_ply(tmp_path / "m.ply", verts, faces, "comment TextureFile t.png",
-               "property float texture_u\nproperty float texture_v", uv)
+    _ascii_ply(
+        tmp_path / "m.ply",
+        verts,
+        faces,
+        "comment TextureFile t.png",
+        "property float texture_u\nproperty float texture_v",
+        uv,
+    )
     m = load_mesh(tmp_path / "m.ply")
     assert m.has_texture and m.texture.shape == (4, 2, 3) and m.texture[0, 0, 0] == 255
     np.testing.assert_array_equal(m.uv, np.array(uv, np.float32))
     # BOP's per-face 'texcoord' lists: every corner becomes its own vertex.
     txt = (tmp_path / "m.ply").read_text().replace("property float texture_u\nproperty float texture_v\n", "")
-    txt = txt.replace("property list uchar int vertex_indices", "property list uchar int vertex_indices\n"
-                      "property list uchar float texcoord")
+    txt = txt.replace(
+        "property list uchar int vertex_indices",
+        "property list uchar int vertex_indices\nproperty list uchar float texcoord",
+    )
     body_start = txt.index("end_header\n") + len("end_header\n")
     vlines = ["0 0 0", "10 0 0", "0 10 0", "0 0 10"]
     flines = ["3 0 1 2 6 0 0 1 0 0 1", "3 0 1 3 6 0 0 1 0 1 1"]
@@ -154,7 +165,9 @@ def test_errors_name_the_file(tmp_path):
     _ascii_ply(tmp_path / "nan.ply", [[0, 0, 0], [10, 0, "nan"], [0, 10, 0]], [[0, 1, 2]])
     with pytest.raises(MeshError, match="NaN"):
         load_mesh(tmp_path / "nan.ply")
-    _ascii_ply(tmp_path / "flat.ply", [[0, 0, 0], [10, 0, 0], [20, 0, 0], [0, 10, 0]], [[0, 1, 2], [0, 2, 1], [0, 1, 3]])
+    _ascii_ply(
+        tmp_path / "flat.ply", [[0, 0, 0], [10, 0, 0], [20, 0, 0], [0, 10, 0]], [[0, 1, 2], [0, 2, 1], [0, 1, 3]]
+    )
     with pytest.raises(MeshError, match="zero area"):
         load_mesh(tmp_path / "flat.ply")
     _ascii_ply(tmp_path / "idx.ply", [[0, 0, 0], [10, 0, 0], [0, 10, 0]], [[0, 1, 5]])
@@ -246,8 +259,10 @@ def _sphere(n_sub=2):
     return v, np.asarray(tm.faces, np.int64)
 
 
-@pytest.mark.parametrize("kind", ["binary_little_endian", "binary_big_endian", "ascii_float", "ascii_double",
-                                  "binary_element_before_vertices"])
+@pytest.mark.parametrize(
+    "kind",
+    ["binary_little_endian", "binary_big_endian", "ascii_float", "ascii_double", "binary_element_before_vertices"],
+)
 def test_vertex_only_reader_equals_the_mesh_reader(tmp_path, kind):
     """load_ply_vertices (the evaluation's reader) and the full PLY reader behind load_mesh return the same
     float64 vertices: the same header and element parsers, minus the faces."""

@@ -1,4 +1,5 @@
 """SCFlow network: shapes, identity at init, gradients, detach points, lookups, PnP path, per-class head."""
+
 import dataclasses
 import math
 
@@ -6,8 +7,7 @@ import pytest
 import torch
 
 from scflow.config import count_parameters, get_preset
-from scflow.geometry import (axis_angle_to_matrix, depth_to_object_points, geodesic_angle, make_pose,
-                             pose_induced_flow)
+from scflow.geometry import axis_angle_to_matrix, depth_to_object_points, geodesic_angle, make_pose, pose_induced_flow
 from scflow.losses import sequence_loss
 from scflow.errors import InputError
 from scflow.model import SCFlow
@@ -17,14 +17,13 @@ from scflow.model.pnp import pnp_poses
 
 def _sphere_depth(B, S, K, centre_z=600.0, radius=60.0):
     """Analytic depth (B,S,S) of a sphere centred on the optical axis (first ray hit), 0 elsewhere."""
-    v, u = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64),
-                          indexing="ij")
+    v, u = torch.meshgrid(torch.arange(S, dtype=torch.float64), torch.arange(S, dtype=torch.float64), indexing="ij")
     Kd = K[0].double()
     x = (u - Kd[0, 2]) / Kd[0, 0]
     y = (v - Kd[1, 2]) / Kd[1, 1]
     # |s (x, y, 1) - (0, 0, c)|^2 = r^2 -> a s^2 - 2 c s + c^2 - r^2 = 0, depth z = s.
     a = x * x + y * y + 1.0
-    disc = centre_z ** 2 - a * (centre_z ** 2 - radius ** 2)
+    disc = centre_z**2 - a * (centre_z**2 - radius**2)
     z = torch.where(disc > 0, (centre_z - disc.clamp_min(0).sqrt()) / a, torch.zeros_like(a))
     return z.float()[None].repeat(B, 1, 1)
 
@@ -128,7 +127,8 @@ def test_detach_points():
     P1, P2 = out["poses"][0], out["poses"][1]
     target = P2[:, :3, :].sum()
     g_pose, g_mask, g_flow, g_h = torch.autograd.grad(
-        target, [P1, out["masks"][0], out["flows"][0], hidden[0]], allow_unused=True, retain_graph=True)
+        target, [P1, out["masks"][0], out["flows"][0], hidden[0]], allow_unused=True, retain_graph=True
+    )
     assert g_pose is None  # previous pose detached
     assert g_mask is None  # mask detached before the pose head
     assert g_flow is None  # input flow of the next iteration detached
@@ -205,9 +205,15 @@ def test_shape_pnp_trains_differently_from_free_pnp():
     T_gt = T0.clone()
     T_gt[:, :3, 3] += torch.tensor([5.0, -4.0, 25.0])
     B = len(T0)
-    b = {"K": K, "T0": T0, "T_gt": T_gt, "visib": (depth > 0).float(), "diameter": torch.full((B,), 120.0),
-         "points": depth_to_object_points(depth, K, T0)[:, (depth > 0)[0]][:, ::7],
-         "symmetric": torch.zeros(B, dtype=torch.bool)}
+    b = {
+        "K": K,
+        "T0": T0,
+        "T_gt": T_gt,
+        "visib": (depth > 0).float(),
+        "diameter": torch.full((B,), 120.0),
+        "points": depth_to_object_points(depth, K, T0)[:, (depth > 0)[0]][:, ::7],
+        "symmetric": torch.zeros(B, dtype=torch.bool),
+    }
     grads, losses = {}, {}
     for name, net in (("shape", net_s), ("free", net_f)):
         out = net(*inp)
@@ -291,20 +297,23 @@ def test_correlation_lookup_matches_direct_dot_products():
     out = corr(coords)
     assert out.shape == (1, 2 * 9, 4, 4)
     # Level 0 window centre (index 4) is <f1(1,2), f2(1,2)> / sqrt(8); offset dx=+1 (index 5) -> f2(1,3).
-    assert out[0, 4, 1, 2].item() == pytest.approx((f1[0, :, 1, 2] @ f2[0, :, 1, 2]).item() / math.sqrt(8),
-                                                   rel=1e-5)
-    assert out[0, 5, 1, 2].item() == pytest.approx((f1[0, :, 1, 2] @ f2[0, :, 1, 3]).item() / math.sqrt(8),
-                                                   rel=1e-5)
+    assert out[0, 4, 1, 2].item() == pytest.approx((f1[0, :, 1, 2] @ f2[0, :, 1, 2]).item() / math.sqrt(8), rel=1e-5)
+    assert out[0, 5, 1, 2].item() == pytest.approx((f1[0, :, 1, 2] @ f2[0, :, 1, 3]).item() / math.sqrt(8), rel=1e-5)
     # Level 1: target (2,1) at level 0 is (0.75, 0.25) at level 1: bilinear mix of pooled cells.
     pooled = torch.nn.functional.avg_pool2d((f1[0, :, 1, 2, None, None] * f2[0]).sum(0)[None] / math.sqrt(8), 2)[0]
-    want = (pooled[0, 0] * 0.25 * 0.75 + pooled[0, 1] * 0.75 * 0.75 + pooled[1, 0] * 0.25 * 0.25
-            + pooled[1, 1] * 0.75 * 0.25)
+    want = (
+        pooled[0, 0] * 0.25 * 0.75
+        + pooled[0, 1] * 0.75 * 0.75
+        + pooled[1, 0] * 0.25 * 0.25
+        + pooled[1, 1] * 0.75 * 0.25
+    )
     assert out[0, 9 + 4, 1, 2].item() == pytest.approx(want.item(), rel=1e-5)
 
 
 def test_low_res_pose_flow_equals_bilinear_downsampling():
     from scflow.model.scflow import cell_centre_points, low_res_pose_flow
     from scflow.model.update import downsample_flow
+
     cfg = _tiny()
     real, render, depth, K, T0, _ = _inputs(cfg)
     T1 = T0.clone()

@@ -1,4 +1,5 @@
 """models_import.import_models, the symmetry specs and `scflow models import`."""
+
 from __future__ import annotations
 
 import json
@@ -69,17 +70,25 @@ def test_symmetry_specs():
     _, s = parse_symmetry("2:continuous:1,1,0@0,0,5")
     np.testing.assert_allclose(s.continuous[0]["axis"], [2**-0.5, 2**-0.5, 0])
     assert s.continuous[0]["offset"].tolist() == [0, 0, 5]
-    for bad, msg in [("x:discrete:z180", "not an integer"), ("1:spiral:z", "kind"), ("1:discrete:z70", "divide 360"),
-                     ("1:discrete:q180", "neither"), ("1:continuous:0,0,0", "zero"), ("1:continuous:w", "axis"),
-                     ("1:discrete:" + ",".join(["2"] * 16), "rigid"), ("1:z", "expected")]:
+    for bad, msg in [
+        ("x:discrete:z180", "not an integer"),
+        ("1:spiral:z", "kind"),
+        ("1:discrete:z70", "divide 360"),
+        ("1:discrete:q180", "neither"),
+        ("1:continuous:0,0,0", "zero"),
+        ("1:continuous:w", "axis"),
+        ("1:discrete:" + ",".join(["2"] * 16), "rigid"),
+        ("1:z", "expected"),
+    ]:
         with pytest.raises(InputError, match=msg):
             parse_symmetry(bad)
 
 
 def test_import_symmetries_and_residual(tmp_path, cylinder):
     out = tmp_path / "m"
-    recs = import_models([cylinder, cylinder], out, ids=[1, 2],
-                         symmetries=["1:continuous:z", "1:discrete:x180", "2:continuous:x"])
+    recs = import_models(
+        [cylinder, cylinder], out, ids=[1, 2], symmetries=["1:continuous:z", "1:discrete:x180", "2:continuous:x"]
+    )
     info = load_models_info(out / "models_info.json")
     assert len(symmetry_transformations(info[1])) == 2 * 315
     # the cylinder (axis z after centring) is invariant about z, not about x
@@ -95,8 +104,22 @@ def test_cli_models_import(tmp_path, metre_box, cylinder, capsys):
     out = tmp_path / "cli"
     assert main(["models", "import", str(metre_box), "--out", str(out)]) == 2
     assert "--scale 1000" in capsys.readouterr().err
-    rc = main(["models", "import", str(metre_box), str(cylinder), "--out", str(out), "--ids", "3,9",
-               "--diameter", "100", "--symmetry", "9:continuous:z"])
+    rc = main(
+        [
+            "models",
+            "import",
+            str(metre_box),
+            str(cylinder),
+            "--out",
+            str(out),
+            "--ids",
+            "3,9",
+            "--diameter",
+            "100",
+            "--symmetry",
+            "9:continuous:z",
+        ]
+    )
     assert rc == 0
     raw = json.loads((out / "models_info.json").read_text())
     assert set(raw) == {"3", "9"} and raw["9"]["symmetries_continuous"] == [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
@@ -160,8 +183,9 @@ def test_cli_refuses_implausible_sizes_with_a_scale_hint(tmp_path, own_meshes, c
     assert "--diameter 5 mm is too small" in _err_line(capsys)
     assert main(["models", "import", str(duck), "--out", str(out), "--force"]) == 0
     o, e = capsys.readouterr()
-    assert e.strip() == (f"warning: {duck}: diameter 1.921 mm is outside the plausible 10-2,000 mm; "
-                         "kept as it is (--force)")
+    assert e.strip() == (
+        f"warning: {duck}: diameter 1.921 mm is outside the plausible 10-2,000 mm; kept as it is (--force)"
+    )
     assert "obj 1:" in o and "diameter 1.92 mm" in o
 
 
@@ -173,8 +197,25 @@ def test_cli_scale_per_mesh(tmp_path, own_meshes, capsys):
     assert main(["models", "import", str(duck), str(domino), "--out", str(out), "--scale", "1000"]) == 0
     o = capsys.readouterr().out
     assert f"obj 1: {duck} -> " in o and "diameter 1920.94 mm" in o and "diameter 57.15 mm" in o
-    assert main(["models", "import", str(duck), str(domino), "--out", str(out), "--ids", "1,8",
-                 "--scale", "duck.obj=50", "--scale", "1000"]) == 0
+    assert (
+        main(
+            [
+                "models",
+                "import",
+                str(duck),
+                str(domino),
+                "--out",
+                str(out),
+                "--ids",
+                "1,8",
+                "--scale",
+                "duck.obj=50",
+                "--scale",
+                "1000",
+            ]
+        )
+        == 0
+    )
     o = capsys.readouterr().out.splitlines()
     assert o[0].startswith(f"obj 1: {duck} -> {out / 'obj_000001.ply'} (scale 50, diameter 96.05 mm")
     assert o[1].startswith(f"obj 8: {domino} -> {out / 'obj_000008.ply'} (scale 1000, diameter 57.15 mm")
@@ -182,19 +223,37 @@ def test_cli_scale_per_mesh(tmp_path, own_meshes, capsys):
     assert infos[1].diameter == pytest.approx(50 * np.sqrt(1 + 1 + 1.69), rel=1e-5)
     assert infos[8].diameter == pytest.approx(1000 * np.linalg.norm([0.0254, 0.00635, 0.0508]), rel=1e-5)
     # a path as typed also names a mesh; a named --diameter wins over a bare --scale
-    assert main(["models", "import", str(duck), str(domino), "--out", str(out), "--ids", "1,8",
-                 "--diameter", f"{duck}=120", "--scale", "1000"]) == 0
+    assert (
+        main(
+            [
+                "models",
+                "import",
+                str(duck),
+                str(domino),
+                "--out",
+                str(out),
+                "--ids",
+                "1,8",
+                "--diameter",
+                f"{duck}=120",
+                "--scale",
+                "1000",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     infos = load_models_info(out / "models_info.json")
     assert infos[1].diameter == pytest.approx(120, rel=1e-5) and infos[8].diameter == pytest.approx(57.15, rel=1e-4)
-    for argv, needle in [(["--scale", "dino.obj=3"], "'dino.obj' is none of the meshes given (duck.obj, domino.obj)"),
-                         (["--scale", "5", "--scale", "1000"], "two values for all meshes"),
-                         (["--scale", "duck.obj=5", "--scale", "duck.obj=6"], "two values"),
-                         (["--scale", "duck.obj=-5"], "positive"),
-                         (["--scale", "duck.obj=x"], "not a number"),
-                         (["--scale", "duck.obj=50", "--diameter", "duck.obj=100"],
-                          "both --scale 50 and --diameter 100"),
-                         (["--scale", "1000", "--diameter", "100"], "both --scale 1000 and --diameter 100")]:
+    for argv, needle in [
+        (["--scale", "dino.obj=3"], "'dino.obj' is none of the meshes given (duck.obj, domino.obj)"),
+        (["--scale", "5", "--scale", "1000"], "two values for all meshes"),
+        (["--scale", "duck.obj=5", "--scale", "duck.obj=6"], "two values"),
+        (["--scale", "duck.obj=-5"], "positive"),
+        (["--scale", "duck.obj=x"], "not a number"),
+        (["--scale", "duck.obj=50", "--diameter", "duck.obj=100"], "both --scale 50 and --diameter 100"),
+        (["--scale", "1000", "--diameter", "100"], "both --scale 1000 and --diameter 100"),
+    ]:
         assert main(["models", "import", str(duck), str(domino), "--out", str(tmp_path / "x"), *argv]) == 2
         assert needle in _err_line(capsys), argv
     assert not (tmp_path / "x").exists()

@@ -1,5 +1,6 @@
 """6D-to-rotation and the pose update stay finite (and a rotation stays a rotation) for degenerate network
 outputs: zero vectors, huge values, inf, NaN; also over many iterations and through a whole network."""
+
 from __future__ import annotations
 
 import math
@@ -19,8 +20,11 @@ any_float = st.one_of(st.sampled_from(SPECIAL), st.floats(allow_nan=True, allow_
 def _is_rotation(R: torch.Tensor, tol: float) -> bool:
     R = R.double()
     eye = torch.eye(3, dtype=torch.float64).expand_as(R)
-    return bool(torch.isfinite(R).all() and (R @ R.transpose(-1, -2) - eye).abs().max() < tol
-                and (torch.linalg.det(R) - 1).abs().max() < tol)
+    return bool(
+        torch.isfinite(R).all()
+        and (R @ R.transpose(-1, -2) - eye).abs().max() < tol
+        and (torch.linalg.det(R) - 1).abs().max() < tol
+    )
 
 
 def _pose(t, dtype=torch.float64):
@@ -53,8 +57,12 @@ def test_rot6d_gradients_finite_for_degenerate_inputs():
 
 
 @FAST
-@given(r6=st.lists(any_float, min_size=6, max_size=6), d=st.lists(any_float, min_size=3, max_size=3),
-       z=st.floats(50.0, 5000.0), xy=st.floats(-500.0, 500.0))
+@given(
+    r6=st.lists(any_float, min_size=6, max_size=6),
+    d=st.lists(any_float, min_size=3, max_size=3),
+    z=st.floats(50.0, 5000.0),
+    xy=st.floats(-500.0, 500.0),
+)
 def test_pose_update_any_output_is_finite(r6, d, z, xy):
     T = _pose([[xy, -xy, z]], torch.float32)
     out = G.apply_pose_update(T, torch.tensor([r6]), torch.tensor([d]))
@@ -67,8 +75,9 @@ def test_pose_update_any_output_is_finite(r6, d, z, xy):
 
 def test_translation_update_bounds_closed_form():
     t = torch.tensor([[30.0, -20.0, 600.0]] * 4, dtype=torch.float64)
-    d = torch.tensor([[0, 0, 1e6], [0, 0, -math.inf], [math.nan, math.nan, math.nan], [1e9, -1e9, 0]],
-                     dtype=torch.float64)
+    d = torch.tensor(
+        [[0, 0, 1e6], [0, 0, -math.inf], [math.nan, math.nan, math.nan], [1e9, -1e9, 0]], dtype=torch.float64
+    )
     out = G.apply_translation_update(t, d)
     assert torch.allclose(out[0], torch.tensor([0.3, -0.2, 6.0], dtype=torch.float64))  # z / 100, same ray
     assert torch.allclose(out[1], torch.tensor([3000.0, -2000.0, 60000.0], dtype=torch.float64))  # z * 100
@@ -114,11 +123,12 @@ def test_network_with_exploding_pose_head_gives_finite_poses():
     S = cfg.crop_size
     K = torch.tensor([[[S * 1.5, 0, S / 2 - 0.5], [0, S * 1.5, S / 2 - 0.5], [0, 0, 1]]])
     depth = torch.zeros(1, S, S)
-    depth[:, S // 4: 3 * S // 4, S // 4: 3 * S // 4] = 600.0
+    depth[:, S // 4 : 3 * S // 4, S // 4 : 3 * S // 4] = 600.0
     T0 = _pose([[0.0, 0.0, 600.0]], torch.float32)
     with torch.inference_mode():
-        out = model(torch.rand(1, 3, S, S), torch.rand(1, 3, S, S), depth, K, T0, torch.zeros(1, dtype=torch.long),
-                    iters=4)
+        out = model(
+            torch.rand(1, 3, S, S), torch.rand(1, 3, S, S), depth, K, T0, torch.zeros(1, dtype=torch.long), iters=4
+        )
     assert len(out["poses"]) == 4
     for T in out["poses"]:
         assert torch.isfinite(T).all() and _is_rotation(T[:, :3, :3], 1e-4)

@@ -1,6 +1,7 @@
 """benchmarks/paper_claims: the whole script end to end at toy scale (tiny preset, 4 steps, 11 synthetic
 images), results.json structure and internal consistency, resume/skip, report rebuilt from results.json,
 and the pieces with closed forms (initial-pose noise, target subsets, claim verdicts)."""
+
 from __future__ import annotations
 
 import copy
@@ -53,9 +54,31 @@ def dataset(tmp_path_factory):
 
 
 def _argv(ds, out, steps=4):
-    return ["--dataset", str(ds), "--config", "tiny", "--steps", str(steps), "--batch-size", "2", "--seed", "0",
-            "--out", str(out), "--eval-every", "2", "--iters", "1,2,4", "--free-iters", "4", "--shape-iters", "2",
-            "--device", "cpu", "--no-progress"]
+    return [
+        "--dataset",
+        str(ds),
+        "--config",
+        "tiny",
+        "--steps",
+        str(steps),
+        "--batch-size",
+        "2",
+        "--seed",
+        "0",
+        "--out",
+        str(out),
+        "--eval-every",
+        "2",
+        "--iters",
+        "1,2,4",
+        "--free-iters",
+        "4",
+        "--shape-iters",
+        "2",
+        "--device",
+        "cpu",
+        "--no-progress",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -74,12 +97,20 @@ def run_dir(dataset, tmp_path_factory):
 def test_results_json_structure_and_consistency(run_dir):
     res = json.loads((run_dir / "results.json").read_text())
     assert res["schema"] == RUN.SCHEMA and res["status"] == "complete"
-    assert res["command"].startswith("python benchmarks/paper_claims/run.py --dataset ") and "--steps 4" in res["command"]
+    assert (
+        res["command"].startswith("python benchmarks/paper_claims/run.py --dataset ") and "--steps 4" in res["command"]
+    )
     assert res["torch"] == torch.__version__
     assert res["hardware"]["cpu_count"] >= 1 and res["hardware"]["torch_threads"] >= 1
     assert res["git_commit"] is None or len(res["git_commit"]) == 40
     s = res["settings"]
-    assert (s["steps"], s["batch_size"], s["seed"], s["crop_size"], s["noise_scales"]) == (4, 2, 0, 64, [0.5, 1, 1.5, 2])
+    assert (s["steps"], s["batch_size"], s["seed"], s["crop_size"], s["noise_scales"]) == (
+        4,
+        2,
+        0,
+        64,
+        [0.5, 1, 1.5, 2],
+    )
     n_inst = s["n_test_instances"]
     assert n_inst >= 3
     assert set(res["variants"]) == set(RUN.VARIANTS)
@@ -180,9 +211,11 @@ def test_noise_statistics_and_scaling():
     assert np.abs(dt1.mean(0)).max() < 1.5
     # three independent N(0, s) angles: for small s the rotation angle's mean square is 3 s^2
     tiny = RUN.noisy(base[:4000], 0.02, seed=3)
-    ang = geodesic_angle(torch.tensor(np.stack([e.R for e in tiny])), torch.eye(3, dtype=torch.float64).expand(4000, 3, 3))
+    ang = geodesic_angle(
+        torch.tensor(np.stack([e.R for e in tiny])), torch.eye(3, dtype=torch.float64).expand(4000, 3, 3)
+    )
     s = np.radians(15 * 0.02)
-    assert float((ang ** 2).mean()) == pytest.approx(3 * s * s, rel=0.06)
+    assert float((ang**2).mean()) == pytest.approx(3 * s * s, rel=0.06)
     same = RUN.noisy(base[:5], 0.0, seed=3)
     assert all(np.array_equal(e.R, np.eye(3)) and np.array_equal(e.t, base[0].t) for e in same)
 
@@ -210,12 +243,20 @@ def _fake(acc: dict, rob: dict | None = None):
 
 
 def test_claim_verdicts():
-    c = REPORT.claims(_fake({"pfa": 0.60, "free_regressor": 0.62, "shape_pnp": 0.66, "scflow": 0.70},
-                            {"pfa": {"0.5": 0.70, "2": 0.55}, "scflow": {"0.5": 0.75, "2": 0.70}}))
+    c = REPORT.claims(
+        _fake(
+            {"pfa": 0.60, "free_regressor": 0.62, "shape_pnp": 0.66, "scflow": 0.70},
+            {"pfa": {"0.5": 0.70, "2": 0.55}, "scflow": {"0.5": 0.75, "2": 0.70}},
+        )
+    )
     assert [x["verdict"] for x in c[:3]] == ["agrees"] * 3
     assert "+10.0" in c[0]["ours"] and "5.0 vs 15.0" in c[2]["ours"]
-    c = REPORT.claims(_fake({"pfa": 0.60, "free_regressor": 0.67, "shape_pnp": 0.66, "scflow": 0.649},
-                            {"pfa": {"0.5": 0.70, "2": 0.65}, "scflow": {"0.5": 0.75, "2": 0.60}}))
+    c = REPORT.claims(
+        _fake(
+            {"pfa": 0.60, "free_regressor": 0.67, "shape_pnp": 0.66, "scflow": 0.649},
+            {"pfa": {"0.5": 0.70, "2": 0.65}, "scflow": {"0.5": 0.75, "2": 0.60}},
+        )
+    )
     assert [x["verdict"] for x in c[:3]] == ["disagrees"] * 3  # 4.9 < 5 points; rows 2/3 swapped; 15 > 5
     c = REPORT.claims(_fake({"pfa": 0.60, "scflow": 0.70}))
     assert [x["verdict"] for x in c[:3]] == ["agrees", "not measured", "not measured"]

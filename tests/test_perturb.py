@@ -1,4 +1,5 @@
 """`scflow perturb`: protocol-noise initial poses as a BOP19 CSV, through the CLI."""
+
 from __future__ import annotations
 
 import os
@@ -19,8 +20,12 @@ def demo():
 
     root = Path(demo_dataset_dir())
     sp = BopDataset(root).split("test")
-    gt = [(s, im, int(g.obj_id), np.asarray(g.R), np.asarray(g.t).reshape(3))
-          for s in sp.scene_ids for im in sp.image_ids(s) for g in sp.gt(s, im)]
+    gt = [
+        (s, im, int(g.obj_id), np.asarray(g.R), np.asarray(g.t).reshape(3))
+        for s in sp.scene_ids
+        for im in sp.image_ids(s)
+        for g in sp.gt(s, im)
+    ]
     return root, gt
 
 

@@ -1,6 +1,7 @@
 """The pixel convention of a dataset's K (docs/bop.md, "Pixel convention"): closed forms for where a point on
 the optical axis lands, the dataset setting (scflow.json, BopDataset argument, open_sources), and scflow's
 renderer putting a symmetric object's silhouette centroid there."""
+
 from __future__ import annotations
 
 import json
@@ -26,12 +27,14 @@ def _project(K, X):
 def test_a_point_on_the_optical_axis_lands_where_each_convention_says():
     axis = [[0.0, 0.0, 300.0], [0.0, 0.0, 1234.5]]
     np.testing.assert_array_equal(_project(opencv_intrinsics(K_STORED, "opencv"), axis), [[W / 2, H / 2]] * 2)
-    np.testing.assert_array_equal(_project(opencv_intrinsics(K_STORED, "corner"), axis),
-                                  [[W / 2 - 0.5, H / 2 - 0.5]] * 2)
+    np.testing.assert_array_equal(
+        _project(opencv_intrinsics(K_STORED, "corner"), axis), [[W / 2 - 0.5, H / 2 - 0.5]] * 2
+    )
     # Every point moves by the same half pixel (the conversion is a translation of the image plane).
     X = np.random.default_rng(0).uniform([-80, -60, 300], [80, 60, 900], (50, 3))
-    np.testing.assert_allclose(_project(opencv_intrinsics(K_STORED, "corner"), X) - _project(K_STORED, X), -0.5,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        _project(opencv_intrinsics(K_STORED, "corner"), X) - _project(K_STORED, X), -0.5, atol=1e-12
+    )
     K = K_STORED.copy()
     opencv_intrinsics(K, "corner")
     np.testing.assert_array_equal(K, K_STORED)  # the input is not modified
@@ -82,12 +85,15 @@ def test_dataset_setting_file_argument_and_open_sources(tmp_path):
     assert tuple(sources[0].split.camera(0, 0)[0][:2, 2]) == c
 
 
-@pytest.mark.parametrize("settings, match", [
-    ({"pixel_convention": "center"}, "pixel_convention must be one of"),
-    ({"pixel_convention": {"train_pbr": "Corner"}}, "pixel_convention must be one of"),
-    ({"pixel_conventon": "corner"}, "unknown key"),
-    (["corner"], "must hold a JSON object"),
-])
+@pytest.mark.parametrize(
+    "settings, match",
+    [
+        ({"pixel_convention": "center"}, "pixel_convention must be one of"),
+        ({"pixel_convention": {"train_pbr": "Corner"}}, "pixel_convention must be one of"),
+        ({"pixel_conventon": "corner"}, "unknown key"),
+        (["corner"], "must hold a JSON object"),
+    ],
+)
 def test_bad_settings_name_the_file(tmp_path, settings, match):
     root = _dataset(tmp_path / "ds", settings)
     with pytest.raises(BopFormatError, match=match) as e:
@@ -119,8 +125,9 @@ def test_rendered_silhouette_centroid_of_an_object_on_the_axis(tmp_path, cx, cy)
 
     torch.set_num_threads(1)
     tm = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
-    mesh = Mesh(np.asarray(tm.vertices, np.float32), np.asarray(tm.faces, np.int64),
-                np.asarray(tm.vertex_normals, np.float32))
+    mesh = Mesh(
+        np.asarray(tm.vertices, np.float32), np.asarray(tm.faces, np.int64), np.asarray(tm.vertex_normals, np.float32)
+    )
     r = create_renderer("torch")
     r.add_mesh(1, mesh)
     T = torch.eye(4)[None]

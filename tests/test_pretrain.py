@@ -1,5 +1,7 @@
-"""Flow pretraining (scflow/flow_pairs.py, scflow/pretrain.py): exact synthetic flow, pure-function pairs, learning, exact resume,
+"""Flow pretraining (scflow/flow_pairs.py, scflow/pretrain.py): exact synthetic flow, pure-function pairs, learning,
+exact resume,
 `scflow train --init-from` of the result, the CLI."""
+
 from __future__ import annotations
 
 import csv
@@ -10,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from scflow.pretrain import (PairDataset, PairParams, PretrainOptions, homography_flow, pretrain,
-                             random_homography, sample_bilinear)
+from scflow.flow_pairs import PairDataset, PairParams, homography_flow, random_homography, sample_bilinear
+from scflow.pretrain import PretrainOptions, pretrain
 
 
 def _opts(out, **kw):
@@ -46,8 +48,9 @@ def test_pair_flow_is_exact_by_construction(objects):
     4-6/255."""
     from scflow.assets import demo_models_dir
 
-    ds = PairDataset(64, 0, PairParams(sprite_views=8), objects_dir=str(demo_models_dir()) if objects else None,
-                     renderer="torch")
+    ds = PairDataset(
+        64, 0, PairParams(sprite_views=8), objects_dir=str(demo_models_dir()) if objects else None, renderer="torch"
+    )
     err_all, err_far, err_shift, n_layers = [], [], [], []
     for k in range(12):
         p, _ = ds.pair(k)
@@ -61,8 +64,8 @@ def test_pair_flow_is_exact_by_construction(objects):
         err_shift.append(np.abs(sample_bilinear(p["img2"], shifted) - img1).mean(-1)[v].mean())
         n_layers.append(len(p["H"]) - 1)
         # the flow of each front layer is its homography's
-        for l, H in enumerate(p["H"]):
-            sel = v & (p["labels"] == l)
+        for layer, H in enumerate(p["H"]):
+            sel = v & (p["labels"] == layer)
             assert np.allclose(p["flow"][:, sel], homography_flow(H, 64)[0][:, sel])
     assert max(n_layers) >= 2
     assert np.mean(err_all) < 2 / 255 and np.mean(err_far) < 1 / 255 and max(err_far) < 3 / 255
@@ -88,8 +91,7 @@ def test_a_100_step_tiny_run_beats_zero_flow_on_heldout_pairs(tmp_path, one_thre
     res = pretrain(_opts(tmp_path / "P", steps=100, batch_size=8, log_every=25, val_every=100, val_n=32))
     rows = list(csv.DictReader(open(tmp_path / "P" / "metrics.csv")))
     assert [int(r["step"]) for r in rows] == [25, 50, 75, 100]
-    assert all(math.isfinite(float(r["loss"])) and float(r["cpu_s"]) > 0 and float(r["steps_per_s"]) > 0
-               for r in rows)
+    assert all(math.isfinite(float(r["loss"])) and float(r["cpu_s"]) > 0 and float(r["steps_per_s"]) > 0 for r in rows)
     assert rows[-1]["val_epe"] and not rows[0]["val_epe"]
     print(f"held-out EPE {res.val['epe_px']:.3f} px vs zero flow {res.val['epe0_px']:.3f} ({res.seconds:.0f} s)")
     assert res.val["epe_px"] < 0.99 * res.val["epe0_px"]
@@ -138,9 +140,20 @@ def test_scflow_train_starts_from_the_pretrained_flow(tmp_path, one_thread):
     for k, v in src.state_dict().items():
         assert torch.equal(model.state_dict()[k], v), k
     assert all(torch.equal(v, head0[k]) for k, v in model.pose_head.state_dict().items())
-    res = train(TrainOptions(data=[str(demo_dataset_dir())], split="test", out=str(tmp_path / "T"), config="tiny",
-                             steps=2, batch_size=2, log_every=1, progress=False, renderer="torch",
-                             init_from=str(tmp_path / "P" / "last")))
+    res = train(
+        TrainOptions(
+            data=[str(demo_dataset_dir())],
+            split="test",
+            out=str(tmp_path / "T"),
+            config="tiny",
+            steps=2,
+            batch_size=2,
+            log_every=1,
+            progress=False,
+            renderer="torch",
+            init_from=str(tmp_path / "P" / "last"),
+        )
+    )
     assert res.step == 2 and math.isfinite(res.last_loss)
     _, tcfg, _ = load_checkpoint(tmp_path / "T" / "last", "cpu")
     assert (tcfg.lookup, tcfg.pose) == ("shape", "regressor")
@@ -151,16 +164,35 @@ def test_cli_pretrain_flow_and_bad_input(tmp_path, capsys, one_thread):
     from scflow.cli import main
 
     run = str(tmp_path / "R")
-    assert main(["pretrain-flow", "--config", "tiny", "--out", run, "--steps", "2", "--batch-size", "2",
-                 "--val-n", "4", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "pretrain-flow",
+                "--config",
+                "tiny",
+                "--out",
+                run,
+                "--steps",
+                "2",
+                "--batch-size",
+                "2",
+                "--val-n",
+                "4",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert "pretrained to step 2" in capsys.readouterr().out
-    for argv, needle in (([ "--steps", "0"], "--steps: must be >= 1"),
-                         (["--batch-size", "-1"], "--batch-size: must be >= 1"),
-                         (["--lr", "nan"], "--lr: must be a positive number"),
-                         (["--backgrounds", str(tmp_path / "none")], "folder does not exist"),
-                         (["--objects-from", str(tmp_path)], "no obj_XXXXXX.ply models"),
-                         (["--config", "huge"], "unknown preset 'huge'"),
-                         (["--device", "tpu"], "device: unknown device 'tpu'")):
+    for argv, needle in (
+        (["--steps", "0"], "--steps: must be >= 1"),
+        (["--batch-size", "-1"], "--batch-size: must be >= 1"),
+        (["--lr", "nan"], "--lr: must be a positive number"),
+        (["--backgrounds", str(tmp_path / "none")], "folder does not exist"),
+        (["--objects-from", str(tmp_path)], "no obj_XXXXXX.ply models"),
+        (["--config", "huge"], "unknown preset 'huge'"),
+        (["--device", "tpu"], "device: unknown device 'tpu'"),
+    ):
         out = str(tmp_path / f"bad{len(needle)}")
         assert main(["pretrain-flow", "--out", out, "--steps", "2", "--no-progress", *argv]) == 2
         err = capsys.readouterr().err.strip()

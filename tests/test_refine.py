@@ -1,4 +1,5 @@
 """Refiner API, `scflow refine` CLI: shapes, cycles, batching, pass-through, CSV round trip, errors."""
+
 from __future__ import annotations
 
 import math
@@ -41,12 +42,16 @@ def save_tiny(stem, object_ids=(1, 2), class_agnostic=False, novel=False, seed=0
     cfg, _ = get_preset("tiny", class_agnostic=class_agnostic, object_ids=tuple(object_ids), pose=pose)
     model = SCFlow(cfg)
     with torch.no_grad():  # the output layers start as the identity update: make the network move poses
-        for prm in (model.pose_head.parameters() if model.pose_head is not None else ()):
+        for prm in model.pose_head.parameters() if model.pose_head is not None else ():
             prm.add_(0.02 * torch.randn_like(prm))
     if diameters is None:
         diameters = [MESHES[o].diameter if o in MESHES else 100.0 for o in object_ids]
-    meta = {"object_ids": list(object_ids), "diameters": [float(d) for d in diameters],
-            "symmetric": [False] * len(object_ids), "novel_objects": novel}
+    meta = {
+        "object_ids": list(object_ids),
+        "diameters": [float(d) for d in diameters],
+        "symmetric": [False] * len(object_ids),
+        "novel_objects": novel,
+    }
     return save_checkpoint(stem, model, cfg, meta)
 
 
@@ -145,8 +150,9 @@ def test_compiled_update_block_gives_the_eager_poses(ckpt):
 def test_compile_failure_falls_back_to_eager_with_a_warning(ckpt, monkeypatch):
     imgs = images()
     eager = make_refiner(ckpt, iters=2).refine(imgs, K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
-    monkeypatch.setattr(torch, "compile", lambda fn, **kw: (lambda *a, **k: (_ for _ in ()).throw(
-        RuntimeError("no C++ compiler found"))))
+    monkeypatch.setattr(
+        torch, "compile", lambda fn, **kw: lambda *a, **k: (_ for _ in ()).throw(RuntimeError("no C++ compiler found"))
+    )
     ref = make_refiner(ckpt, iters=2, compile=True)
     with pytest.warns(RuntimeWarning, match="torch.compile is not usable here.*no C\\+\\+ compiler"):
         res = ref.refine(imgs, K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
@@ -155,10 +161,15 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(ckpt, monkeypatch):
 
 
 def test_unusable_inputs_pass_through(ckpt):
-    bad = np.stack([pose(0.0, (0, 0, -500)),        # behind the camera
-                    pose(0.0, (1e5, 0, 1000)),      # far outside the image
-                    pose(0.0, (0, 0, 1e6)),         # a fraction of a pixel
-                    pose(0.0, (0, 0, 600)), GOOD[0]])
+    bad = np.stack(
+        [
+            pose(0.0, (0, 0, -500)),  # behind the camera
+            pose(0.0, (1e5, 0, 1000)),  # far outside the image
+            pose(0.0, (0, 0, 1e6)),  # a fraction of a pixel
+            pose(0.0, (0, 0, 600)),
+            GOOD[0],
+        ]
+    )
     bad[3, 0, 0] = np.nan
     ref = make_refiner(ckpt)
     res = ref.refine(images(1), K_IMG, [1, 1, 1, 1, 1], bad)
@@ -185,8 +196,8 @@ def test_instance_problems_closed_form():
     T = torch.as_tensor(pose(0.0, (0, 0, 1000)))[None]
     K = torch.as_tensor(K_IMG)[None]
     hw = torch.tensor([[H, W]])
-    assert instance_problems(square(10.0), T, K, hw) == [None]          # 10 x 10 px = 100: enough
-    r = instance_problems(square(9.0), T, K, hw)[0]                     # 9 x 9 = 81 px
+    assert instance_problems(square(10.0), T, K, hw) == [None]  # 10 x 10 px = 100: enough
+    r = instance_problems(square(9.0), T, K, hw)[0]  # 9 x 9 = 81 px
     assert r is not None and "covers only 81 px" in r
     # Half of a 40 x 40 px square beyond the right border: 20.5 x 40 px visible (the border is at W - 0.5).
     Tr = torch.as_tensor(pose(0.0, (1000 * (W - 1 - 159.5) / 500, 0, 1000)))[None]
@@ -197,9 +208,9 @@ def test_instance_problems_closed_form():
 def test_chunk_size_from_memory_budget():
     from scflow.refine import chunk_size
 
-    per = 4 * (64 / 8) ** 4 * 4 / 3 + 2048 * 64 ** 2  # bytes per instance at a 64 px crop
+    per = 4 * (64 / 8) ** 4 * 4 / 3 + 2048 * 64**2  # bytes per instance at a 64 px crop
     assert chunk_size(16, 64) == 16
-    assert chunk_size(16, 64, 40) == int(40 * 2 ** 20 // per) == 4
+    assert chunk_size(16, 64, 40) == int(40 * 2**20 // per) == 4
     assert chunk_size(16, 256, 1) == 1
     with pytest.raises(InputError):
         chunk_size(0, 64)
@@ -249,8 +260,14 @@ def demo_synthetic_errors():
     n = 16
     obj = [ids[i % len(ids)] for i in range(n)]
     R = random_rotation(n, generator=g, dtype=torch.float64)
-    t = torch.stack([torch.empty(n).uniform_(-40, 40, generator=g), torch.empty(n).uniform_(-30, 30, generator=g),
-                     torch.empty(n).uniform_(500, 800, generator=g)], 1).double()
+    t = torch.stack(
+        [
+            torch.empty(n).uniform_(-40, 40, generator=g),
+            torch.empty(n).uniform_(-30, 30, generator=g),
+            torch.empty(n).uniform_(500, 800, generator=g),
+        ],
+        1,
+    ).double()
     T_gt = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
     T_gt[:, :3, :3], T_gt[:, :3, 3] = R, t
     Kt = torch.as_tensor(K_IMG * [[2, 1, 2], [1, 2, 2], [1, 1, 1]])  # 640x480 camera
@@ -284,10 +301,13 @@ def test_demo_checkpoint_cuts_the_median_pose_error_under_the_paper_noise(demo_s
     assert float(after.median()) < 0.85 * float(before.median()), (float(before.median()), float(after.median()))
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped demo checkpoint is under-trained (CPU budget; see "
-                   "benchmarks/demo_refiner/README.md): it halves the median ADD error (0.378 -> 0.177 d) but "
-                   "lifts the share of instances under 0.1 d only from 0 to 1/16, not by the 0.25 asked. strict: "
-                   "a checkpoint that passes turns this into an XPASS failure, so the marker must then go")
+@pytest.mark.xfail(
+    strict=True,
+    reason="the shipped demo checkpoint is under-trained (CPU budget; see "
+    "benchmarks/demo_refiner/README.md): it halves the median ADD error (0.378 -> 0.177 d) but "
+    "lifts the share of instances under 0.1 d only from 0 to 1/16, not by the 0.25 asked. strict: "
+    "a checkpoint that passes turns this into an XPASS failure, so the marker must then go",
+)
 def test_demo_checkpoint_lifts_the_share_under_a_tenth_of_the_diameter(demo_synthetic_errors):
     before, after = demo_synthetic_errors
     assert float((after < 0.1).double().mean()) >= float((before < 0.1).double().mean()) + 0.25
@@ -336,13 +356,28 @@ def test_cli_csv_in_csv_out(bop, ckpt, tmp_path, capsys):
     init = init_rows({0: [(1, 0.9, GOOD[0]), (2, 0.8, GOOD[1]), (1, 0.3, behind)], 1: [(2, 0.7, GOOD[2])]})
     write_results_csv(tmp_path / "init.csv", init)
     out = tmp_path / "out" / "refined.csv"
-    rc = run_cli(bop, "--init", tmp_path / "init.csv", "--out", out, "--checkpoint", ckpt, "--device", "cpu",
-                 "--iters", "2", "--batch-size", "2", "--no-progress")
+    rc = run_cli(
+        bop,
+        "--init",
+        tmp_path / "init.csv",
+        "--out",
+        out,
+        "--checkpoint",
+        ckpt,
+        "--device",
+        "cpu",
+        "--iters",
+        "2",
+        "--batch-size",
+        "2",
+        "--no-progress",
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     got = read_results_csv(out)
-    assert [(e.scene_id, e.im_id, e.obj_id, e.score) for e in got] == \
-           [(e.scene_id, e.im_id, e.obj_id, e.score) for e in init]
+    assert [(e.scene_id, e.im_id, e.obj_id, e.score) for e in got] == [
+        (e.scene_id, e.im_id, e.obj_id, e.score) for e in init
+    ]
     t0 = {e.time for e in got if e.im_id == 0}
     t1 = {e.time for e in got if e.im_id == 1}
     assert len(t0) == 1 and len(t1) == 1 and min(t0 | t1) > 0 and t0 != {0.5}
@@ -374,8 +409,13 @@ def test_cli_bad_input_exit_2(case, bop, ckpt, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("scflow refine: error:")
     assert not out.exists()
-    expect = {"missing_init": "not found", "bad_csv": "init.csv:2", "unknown_object": "[7]",
-              "unknown_image": "image 5", "missing_dataset": "not found"}[case]
+    expect = {
+        "missing_init": "not found",
+        "bad_csv": "init.csv:2",
+        "unknown_object": "[7]",
+        "unknown_image": "image 5",
+        "missing_dataset": "not found",
+    }[case]
     assert expect in err[0]
 
 
@@ -389,8 +429,20 @@ def test_cli_demo_refiner_takes_new_ids_and_flags_reused_ones(bop, tmp_path, cap
     save_ply(MESHES[2], bop / "models" / "obj_000008.ply")
     write_results_csv(tmp_path / "init.csv", init_rows({0: [(1, 0.9, GOOD[0]), (2, 0.8, GOOD[1]), (8, 0.7, GOOD[2])]}))
     out = tmp_path / "out.csv"
-    rc = run_cli(bop, "--init", tmp_path / "init.csv", "--out", out, "--checkpoint", "demo", "--device", "cpu",
-                 "--iters", "1", "--no-progress")
+    rc = run_cli(
+        bop,
+        "--init",
+        tmp_path / "init.csv",
+        "--out",
+        out,
+        "--checkpoint",
+        "demo",
+        "--device",
+        "cpu",
+        "--iters",
+        "1",
+        "--no-progress",
+    )
     err = capsys.readouterr().err.splitlines()
     assert rc == 0, err
     assert [e.obj_id for e in read_results_csv(out)] == [1, 2, 8]
@@ -407,8 +459,20 @@ def test_cli_per_class_checkpoint_refuses_new_ids_and_flags_reused_ones(bop, tmp
 
     ck = save_tiny(tmp_path / "pc", diameters=(1.04 * MESHES[1].diameter, 150.0))  # obj 1 within 5%, obj 2 not
     write_results_csv(tmp_path / "ok.csv", init_rows({0: [(1, 0.9, GOOD[0]), (2, 0.8, GOOD[1])]}))
-    rc = run_cli(bop, "--init", tmp_path / "ok.csv", "--out", tmp_path / "o.csv", "--checkpoint", ck,
-                 "--device", "cpu", "--iters", "1", "--no-progress")
+    rc = run_cli(
+        bop,
+        "--init",
+        tmp_path / "ok.csv",
+        "--out",
+        tmp_path / "o.csv",
+        "--checkpoint",
+        ck,
+        "--device",
+        "cpu",
+        "--iters",
+        "1",
+        "--no-progress",
+    )
     err = capsys.readouterr().err.splitlines()
     assert rc == 0, err
     warn = [ln for ln in err if ln.startswith("warning:")]
@@ -418,8 +482,18 @@ def test_cli_per_class_checkpoint_refuses_new_ids_and_flags_reused_ones(bop, tmp
 
     save_ply(MESHES[1], bop / "models" / "obj_000008.ply")
     write_results_csv(tmp_path / "new.csv", init_rows({0: [(1, 0.9, GOOD[0]), (8, 0.8, GOOD[1])]}))
-    rc = run_cli(bop, "--init", tmp_path / "new.csv", "--out", tmp_path / "n.csv", "--checkpoint", ck,
-                 "--device", "cpu", "--no-progress")
+    rc = run_cli(
+        bop,
+        "--init",
+        tmp_path / "new.csv",
+        "--out",
+        tmp_path / "n.csv",
+        "--checkpoint",
+        ck,
+        "--device",
+        "cpu",
+        "--no-progress",
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1, err
     assert "not trained on object(s) [8]" in err[0] and "per-class" in err[0] and "class-agnostic" in err[0]
@@ -442,8 +516,20 @@ def test_cli_interrupt_leaves_no_output(bop, ckpt, tmp_path, monkeypatch, capsys
 
     monkeypatch.setattr(refine_mod.Refiner, "refine", interrupted)
     out = tmp_path / "out.csv"
-    rc = run_cli(bop, "--init", tmp_path / "init.csv", "--out", out, "--checkpoint", ckpt, "--device", "cpu",
-                 "--batch-size", "1", "--no-progress")
+    rc = run_cli(
+        bop,
+        "--init",
+        tmp_path / "init.csv",
+        "--out",
+        out,
+        "--checkpoint",
+        ckpt,
+        "--device",
+        "cpu",
+        "--batch-size",
+        "1",
+        "--no-progress",
+    )
     assert rc == 130 and calls["n"] == 2
     assert not out.exists() and not list(tmp_path.glob(".out.csv*"))
 
@@ -453,8 +539,7 @@ def test_cuda_matches_cpu(ckpt):
     from scflow.refine import Refiner
 
     a = make_refiner(ckpt).refine(images(), K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
-    b = Refiner.from_checkpoint(ckpt, meshes=MESHES, device="cuda").refine(images(), K_IMG, [1, 2, 1], GOOD,
-                                                                          [0, 0, 1])
+    b = Refiner.from_checkpoint(ckpt, meshes=MESHES, device="cuda").refine(images(), K_IMG, [1, 2, 1], GOOD, [0, 0, 1])
     assert b.poses.device.type == "cpu"
     assert torch.allclose(a.poses, b.poses, atol=1e-2)
 

@@ -7,6 +7,7 @@ other synthetic images of the same objects) with the shipped class-agnostic tiny
 `Refiner.from_checkpoint("demo")`, through the public API (`refine_estimates`, as `scflow demo` does, and
 `Refiner.refine`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,8 +38,13 @@ def add_over_diameter(rows, gt, meshes, info) -> np.ndarray:
     from scflow.bop.models import is_symmetric
     from scflow.eval.metrics import add_s
 
-    return np.array([add_s(e.R, e.t, g.R, g.t, meshes[e.obj_id].vertices.astype(np.float64),
-                           is_symmetric(info[e.obj_id])) / info[e.obj_id].diameter for e, g in zip(rows, gt)])
+    return np.array(
+        [
+            add_s(e.R, e.t, g.R, g.t, meshes[e.obj_id].vertices.astype(np.float64), is_symmetric(info[e.obj_id]))
+            / info[e.obj_id].diameter
+            for e, g in zip(rows, gt)
+        ]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -90,8 +96,10 @@ def test_demo_refiner_reduces_the_median_pose_error_on_the_demo_split(demo_error
     """
     before, after = demo_errors
     ratio = float(np.median(after) / np.median(before))
-    msg = (f"median ADD(-S)/d {np.median(before):.3f} -> {np.median(after):.3f} (ratio {ratio:.3f}, bar "
-           f"{MAX_MEDIAN_RATIO}); improved {np.mean(after < before):.0%} of {len(before)} instances")
+    msg = (
+        f"median ADD(-S)/d {np.median(before):.3f} -> {np.median(after):.3f} (ratio {ratio:.3f}, bar "
+        f"{MAX_MEDIAN_RATIO}); improved {np.mean(after < before):.0%} of {len(before)} instances"
+    )
     print(msg)
     assert ratio <= MAX_MEDIAN_RATIO, msg
 
@@ -141,5 +149,4 @@ def test_refiner_feeds_the_network_unit_range_crops_and_crop_K(demo):
         uv = project(transform_points(T, pts), K)
         lo, hi = uv.amin(1), uv.amax(1)
         torch.testing.assert_close((lo + hi) / 2, torch.full_like(lo, (S - 1) / 2), atol=1e-2, rtol=0)
-        torch.testing.assert_close((hi - lo).amax(-1), torch.full_like(lo[:, 0], S / ref.crop_scale),
-                                   atol=1e-2, rtol=0)
+        torch.testing.assert_close((hi - lo).amax(-1), torch.full_like(lo[:, 0], S / ref.crop_scale), atol=1e-2, rtol=0)

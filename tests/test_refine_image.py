@@ -1,6 +1,7 @@
 """`scflow refine --image`: one image, a camera, meshes and initial poses in JSON, no BOP folder; end to end
 through the CLI with the shipped demo refiner on small synthetic images (`scflow.synth` of the demo objects).
 """
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,17 @@ def scenes(tmp_path_factory):
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("synth") / "data"
-    synthesize(demo_models_dir(), root, split="test", n_images=N_IMAGES, seed=0, objects_per_image=(OBJECTS, OBJECTS),
-               width=W, height=H, progress=False)
+    synthesize(
+        demo_models_dir(),
+        root,
+        split="test",
+        n_images=N_IMAGES,
+        seed=0,
+        objects_per_image=(OBJECTS, OBJECTS),
+        width=W,
+        height=H,
+        progress=False,
+    )
     ds = BopDataset(root)
     return ds.split("test"), ds.models_info
 
@@ -107,7 +117,7 @@ def test_json_camera_and_fx_fy_cx_cy_give_the_same_output(scenes, initial, tmp_p
     K = split.camera(0, 0)[0]
     cam = ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     i = argv.index("--camera")
-    code, _, err = run_cli(argv[:i + 1] + [cam] + argv[i + 2:] + ["--out", tmp_path / "b.json"], capsys)
+    code, _, err = run_cli(argv[: i + 1] + [cam] + argv[i + 2 :] + ["--out", tmp_path / "b.json"], capsys)
     assert code == 0, err
     a, b = read_out(tmp_path / "a.json"), read_out(tmp_path / "b.json")
     assert [e["label"] for e in a] == [NAMES[g.obj_id] for _, g in which]
@@ -150,8 +160,10 @@ def test_refined_poses_are_rotations_and_closer_to_the_gt(scenes, initial, tmp_p
     for proto, vals in err_of.items():
         b, a = np.array(vals).T
         ratio = float(np.median(a) / np.median(b))
-        msgs.append(f"{proto}: median ADD(-S)/d {np.median(b):.3f} -> {np.median(a):.3f} (ratio {ratio:.3f}, "
-                    f"bar {MAX_RATIO[proto]}) on {len(b)} instances, {np.mean(a < b):.0%} improved")
+        msgs.append(
+            f"{proto}: median ADD(-S)/d {np.median(b):.3f} -> {np.median(a):.3f} (ratio {ratio:.3f}, "
+            f"bar {MAX_RATIO[proto]}) on {len(b)} instances, {np.mean(a < b):.0%} improved"
+        )
     print("; ".join(msgs))
     for proto, msg in zip(err_of, msgs):
         b, a = np.array(err_of[proto]).T
@@ -194,12 +206,18 @@ def test_two_format_equals_R_t_format(scenes, initial, tmp_path, capsys):
     code, _, err = run_cli(argv + ["--out", tmp_path / "rt.json"], capsys)
     assert code == 0, err
     entries = json.loads((tmp_path / "init.json").read_text())
-    two = [{"label": e["label"], "TWO": [Rotation.from_matrix(e["R"]).as_quat().tolist(),
-                                         (np.array(e["t"]) / 1000.0).tolist()]} for e in entries]
+    two = [
+        {
+            "label": e["label"],
+            "TWO": [Rotation.from_matrix(e["R"]).as_quat().tolist(), (np.array(e["t"]) / 1000.0).tolist()],
+        }
+        for e in entries
+    ]
     (tmp_path / "two.json").write_text(json.dumps(two))
     i = argv.index("--init")
-    code, _, err = run_cli(argv[:i + 1] + [tmp_path / "two.json"] + argv[i + 2:] + ["--out", tmp_path / "two_out.json"],
-                           capsys)
+    code, _, err = run_cli(
+        argv[: i + 1] + [tmp_path / "two.json"] + argv[i + 2 :] + ["--out", tmp_path / "two_out.json"], capsys
+    )
     assert code == 0, err
     rt, tw = read_out(tmp_path / "rt.json"), read_out(tmp_path / "two_out.json")
     assert [e["label"] for e in rt] == [e["label"] for e in tw]
@@ -210,6 +228,7 @@ def test_two_format_equals_R_t_format(scenes, initial, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------------- bad inputs
+
 
 @pytest.fixture()
 def good(scenes, initial, tmp_path):
@@ -222,7 +241,7 @@ def good(scenes, initial, tmp_path):
 
 def _replace(argv, flag, value):
     i = argv.index(flag)
-    return argv[:i + 1] + [value] + argv[i + 2:]
+    return argv[: i + 1] + [value] + argv[i + 2 :]
 
 
 def _edit_init(argv, tmp_path, fn):
@@ -287,7 +306,7 @@ def test_missing_mesh_file(good, tmp_path, capsys):
     i = argv.index("--mesh")
     label = argv[i + 1].split("=")[0]
     missing = tmp_path / "nowhere" / "ghost.ply"
-    cli_error(argv[:i + 1] + [f"{label}={missing}"] + argv[i + 2:], capsys, missing, "not found")
+    cli_error(argv[: i + 1] + [f"{label}={missing}"] + argv[i + 2 :], capsys, missing, "not found")
     assert not out.exists()
 
 
@@ -302,7 +321,7 @@ def test_mesh_in_metres(good, tmp_path, capsys):
     m.__dict__.pop("diameter", None)
     metres = tmp_path / "in_metres.ply"
     save_ply(m, metres)
-    cli_error(argv[:i + 1] + [f"{label}={metres}"] + argv[i + 2:], capsys, metres, "metres", "--scale 1000")
+    cli_error(argv[: i + 1] + [f"{label}={metres}"] + argv[i + 2 :], capsys, metres, "metres", "--scale 1000")
     assert not out.exists()
 
 
@@ -322,7 +341,7 @@ def test_image_together_with_dataset_dir(good, tmp_path, capsys):
     cli_error(argv + ["--shard", "0/2"], capsys, "--shard")
     # and the options of this mode without --image
     i = argv.index("--image")
-    cli_error(argv[:i] + argv[i + 2:], capsys, "--camera", "--mesh", "only with --image")
+    cli_error(argv[:i] + argv[i + 2 :], capsys, "--camera", "--mesh", "only with --image")
     assert not out.exists()
 
 
@@ -346,7 +365,11 @@ def test_per_class_checkpoint_is_refused(good, tmp_path, capsys):
     argv, out = good
     torch.manual_seed(0)
     cfg, _ = get_preset("tiny", class_agnostic=False, object_ids=(1, 2))
-    ckpt = save_checkpoint(tmp_path / "per_class", SCFlow(cfg), cfg,
-                           {"object_ids": [1, 2], "diameters": [100.0, 100.0], "symmetric": [False, False]})
+    ckpt = save_checkpoint(
+        tmp_path / "per_class",
+        SCFlow(cfg),
+        cfg,
+        {"object_ids": [1, 2], "diameters": [100.0, 100.0], "symmetric": [False, False]},
+    )
     cli_error(argv + ["--checkpoint", ckpt], capsys, "per-class", "class-agnostic")
     assert not out.exists()

@@ -1,4 +1,5 @@
 """Renderer backends against each other, an independent float64 ray cast and closed forms."""
+
 from __future__ import annotations
 
 import subprocess
@@ -20,8 +21,10 @@ BACKENDS = ["gl", "torch"]
 
 def _mesh(tm: trimesh.Trimesh, **kw) -> Mesh:
     return Mesh(
-        vertices=np.asarray(tm.vertices, np.float32), faces=np.asarray(tm.faces, np.int64),
-        normals=np.asarray(tm.vertex_normals, np.float32), **kw,
+        vertices=np.asarray(tm.vertices, np.float32),
+        faces=np.asarray(tm.faces, np.int64),
+        normals=np.asarray(tm.vertex_normals, np.float32),
+        **kw,
     )
 
 
@@ -242,8 +245,7 @@ def test_texture_rgb_agrees_between_backends(renderers):
 def test_batch_equals_one_by_one_and_chunking(renderers, be, monkeypatch):
     rng = np.random.default_rng(0)
     ids = [1, 3, 2, 1, 2, 3, 1]
-    T = torch.stack([_pose(_rot(rng.normal(size=3)), (rng.uniform(-20, 20), rng.uniform(-20, 20), 450.0))
-                     for _ in ids])
+    T = torch.stack([_pose(_rot(rng.normal(size=3)), (rng.uniform(-20, 20), rng.uniform(-20, 20), 450.0)) for _ in ids])
     K = K0.expand(len(ids), 3, 3)
     r = renderers[be]
     batch = r.render(ids, T, K, SIZE)

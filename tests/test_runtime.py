@@ -1,4 +1,5 @@
 """scflow/runtime.py: one spelling of device, precision and threads for every command."""
+
 from __future__ import annotations
 
 import pytest
@@ -25,8 +26,10 @@ def test_device_and_precision_spellings():
         check_precision("fp16", cpu)
 
 
-@pytest.mark.parametrize("cores, load, want", [(2, 0.0, 2), (2, 0.4, 2), (2, 0.6, 1), (2, 1.0, 1), (2, 5.0, 1),
-                                               (16, 3.2, 13), (16, 0.0, 16), (1, 0.0, 1)])
+@pytest.mark.parametrize(
+    "cores, load, want",
+    [(2, 0.0, 2), (2, 0.4, 2), (2, 0.6, 1), (2, 1.0, 1), (2, 5.0, 1), (16, 3.2, 13), (16, 0.0, 16), (1, 0.0, 1)],
+)
 def test_auto_threads_leaves_the_busy_cores_alone(cores, load, want):
     assert auto_threads(cores, load) == want
 

@@ -1,6 +1,7 @@
 """benchmarks/speed.py: the whole script at toy scale (tiny preset, --quick) and its JSON schema; the
 target verdicts and ratios (closed forms); the Refiner's --precision / --channels-last options, and
 float32 pose geometry under bf16 autocast."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -30,8 +31,21 @@ REPORT = _load("speed_report")
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("speed")
-    cmd = [sys.executable, str(BENCH / "speed.py"), "--presets", "tiny", "--batch-sizes", "1,2", "--quick",
-           "--device", "cpu", "--memory-instances", "5", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        str(BENCH / "speed.py"),
+        "--presets",
+        "tiny",
+        "--batch-sizes",
+        "1,2",
+        "--quick",
+        "--device",
+        "cpu",
+        "--memory-instances",
+        "5",
+        "--out",
+        str(out),
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     return json.loads((out / "speed.json").read_text()), (out / "speed.md").read_text()
@@ -78,13 +92,17 @@ def test_verdicts_and_ratios_closed_form():
     assert REPORT._verdict(None, "<=", 1.0) == ("not measured", "")
 
     def row(method, ms, prof):
-        return {"preset": "cpu", "method": method, "batch": 1, "stages_ms_per_object": prof,
-                "e2e": {"ms_per_object": ms, "objects_per_s": 1000.0 / ms}}
+        return {
+            "preset": "cpu",
+            "method": method,
+            "batch": 1,
+            "stages_ms_per_object": prof,
+            "e2e": {"ms_per_object": ms, "objects_per_s": 1000.0 / ms},
+        }
 
     rows = [row("scflow", 40.0, {"update": 30.0, "render": 10.0}), row("pfa", 100.0, {"pnp": 1.0})]
     q = REPORT.ratios(rows)
-    assert q == [{"preset": "cpu", "batch": 1, "scflow_ms_per_object": 40.0, "pfa_ms_per_object": 100.0,
-                  "ratio": 0.4}]
+    assert q == [{"preset": "cpu", "batch": 1, "scflow_ms_per_object": 40.0, "pfa_ms_per_object": 100.0, "ratio": 0.4}]
     res = {"meta": {"device": "cpu"}, "results": rows, "ratios": q}
     t = {x["target"]: x for x in REPORT.targets(res)}
     b1 = t["CPU preset, batch 1, 8 iterations, end to end with rendering"]
@@ -96,12 +114,21 @@ def test_verdicts_and_ratios_closed_form():
 def test_structural_ratio_closed_form():
     """shared 10 ms; PFA: 12 iterations of 2 ms + PnP 6 -> 40 ms; SCFlow: 8 iterations of 3 ms -> 34 ms.
     With PFA's iteration cost SCFlow would take 10 + 8*2 = 26 ms: structural 26/40, profiled 34/40."""
-    def row(method, iters, prof):
-        return {"preset": "cpu", "method": method, "batch": 8, "iters": iters, "stages_ms_per_object": prof,
-                "e2e": {"ms_per_object": sum(prof.values()), "objects_per_s": 1.0}}
 
-    rows = [row("scflow", 8, {"fnet": 6.0, "render": 4.0, "update": 16.0, "pose_head": 8.0}),
-            row("pfa", 12, {"fnet": 6.0, "render": 4.0, "update": 18.0, "lookup": 6.0, "pnp": 6.0})]
+    def row(method, iters, prof):
+        return {
+            "preset": "cpu",
+            "method": method,
+            "batch": 8,
+            "iters": iters,
+            "stages_ms_per_object": prof,
+            "e2e": {"ms_per_object": sum(prof.values()), "objects_per_s": 1.0},
+        }
+
+    rows = [
+        row("scflow", 8, {"fnet": 6.0, "render": 4.0, "update": 16.0, "pose_head": 8.0}),
+        row("pfa", 12, {"fnet": 6.0, "render": 4.0, "update": 18.0, "lookup": 6.0, "pnp": 6.0}),
+    ]
     (q,) = REPORT.structural_ratios(rows)
     assert q["shared_ms"] == 10.0 and q["pfa_iteration_ms"] == 2.0 and q["scflow_iteration_ms"] == 3.0
     assert q["structural_ratio"] == pytest.approx(26.0 / 40.0) and q["profiled_ratio"] == pytest.approx(34.0 / 40.0)
@@ -127,8 +154,7 @@ def test_refine_cli_has_precision_and_channels_last():
 
     p = argparse.ArgumentParser()
     cmd.add_arguments(p)
-    a = p.parse_args(["DS", "--init", "a.csv", "--out", "b.csv", "--precision", "bf16", "--channels-last",
-                      "--compile"])
+    a = p.parse_args(["DS", "--init", "a.csv", "--out", "b.csv", "--precision", "bf16", "--channels-last", "--compile"])
     assert a.precision == "bf16" and a.channels_last is True and a.compile is True
     assert p.parse_args(["DS", "--init", "a.csv", "--out", "b.csv"]).precision == "fp32"
 

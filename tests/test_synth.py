@@ -1,4 +1,5 @@
 """Synthetic BOP data (scflow.synth), procedural backgrounds, and the shipped demo object set."""
+
 from __future__ import annotations
 
 import hashlib
@@ -34,7 +35,11 @@ def _write_models(root: Path) -> Path:
 
     root.mkdir(parents=True, exist_ok=True)
     infos = {}
-    shapes = [trimesh.creation.box((60, 40, 30)), trimesh.creation.icosphere(2, 35.0), trimesh.creation.cylinder(25, 90, sections=24)]
+    shapes = [
+        trimesh.creation.box((60, 40, 30)),
+        trimesh.creation.icosphere(2, 35.0),
+        trimesh.creation.cylinder(25, 90, sections=24),
+    ]
     for i, tm in enumerate(shapes, 1):
         v = np.asarray(tm.vertices, np.float32)
         c = (v - v.min(0)) / np.ptp(v, 0)
@@ -53,7 +58,9 @@ def models(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def dataset(models, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ds") / "ds"
-    s = synth.synthesize(models, out, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False)
+    s = synth.synthesize(
+        models, out, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False
+    )
     assert (s.n_written, s.n_skipped) == (6, 0)
     return out
 
@@ -70,7 +77,11 @@ def renderer(models):
 
 
 def _tree_bytes(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 # --------------------------------------------------------------------------- dataset round trip
@@ -115,8 +126,12 @@ def test_masks_agree_with_depth_and_independent_renders(dataset, renderer):
         for g, info in zip(split.gt(0, im_id), split.gt_info(0, im_id)):
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = g.R, g.t
-            out = renderer.render([g.obj_id], torch.tensor(T[None], dtype=torch.float32),
-                                  torch.tensor(K[None], dtype=torch.float32), (H, W))
+            out = renderer.render(
+                [g.obj_id],
+                torch.tensor(T[None], dtype=torch.float32),
+                torch.tensor(K[None], dtype=torch.float32),
+                (H, W),
+            )
             m_ref, d_ref = out.mask[0].numpy(), out.depth[0].numpy()
             mask, vis = split.mask(0, im_id, g.gt_id), split.mask_visib(0, im_id, g.gt_id)
             assert (mask == m_ref).mean() > 0.999  # same renderer; float32 vs float64 pose rounding only
@@ -160,8 +175,12 @@ def test_visib_fract_on_constructed_occlusion_and_truncation():
 
     def rect(T, sx, sy):
         x, y, z = T[:3, 3]
-        return (79.5 + 200 * (x - sx / 2) / z, 79.5 + 200 * (x + sx / 2) / z,
-                59.5 + 200 * (y - sy / 2) / z, 59.5 + 200 * (y + sy / 2) / z)
+        return (
+            79.5 + 200 * (x - sx / 2) / z,
+            79.5 + 200 * (x + sx / 2) / z,
+            59.5 + 200 * (y - sy / 2) / z,
+            59.5 + 200 * (y + sy / 2) / z,
+        )
 
     a, b = rect(TA, 40, 40), rect(TB, 200, 60)
     n_a = _plate_count(a[0], a[1]) * _plate_count(a[2], a[3])
@@ -198,7 +217,9 @@ def test_composite_closed_form():
 def test_same_seed_byte_identical_and_resume(models, dataset, tmp_path, monkeypatch):
     ref = _tree_bytes(dataset)
     again = tmp_path / "again"
-    synth.synthesize(models, again, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False)
+    synth.synthesize(
+        models, again, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False
+    )
     assert _tree_bytes(again) == ref
 
     # Interrupt after 4 images, then resume: same bytes, finished images not rewritten.
@@ -214,27 +235,45 @@ def test_same_seed_byte_identical_and_resume(models, dataset, tmp_path, monkeypa
 
     monkeypatch.setattr(synth, "render_image", flaky)
     with pytest.raises(KeyboardInterrupt):
-        synth.synthesize(models, part, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False)
+        synth.synthesize(
+            models, part, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False
+        )
     monkeypatch.setattr(synth, "render_image", real)
     done = json.loads((part / "test" / "000000" / "scene_gt.json").read_text())
     assert sorted(int(k) for k in done) == [0, 1, 2, 3]
     rgb0 = part / "test" / "000000" / "rgb" / "000000.png"
     stamp = rgb0.stat().st_mtime_ns, rgb0.stat().st_ino
-    s = synth.synthesize(models, part, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False)
+    s = synth.synthesize(
+        models, part, "test", n_images=6, seed=3, objects_per_image=(3, 4), width=W, height=H, progress=False
+    )
     assert (s.n_written, s.n_skipped) == (2, 4)
     assert (rgb0.stat().st_mtime_ns, rgb0.stat().st_ino) == stamp
     assert _tree_bytes(part) == ref
 
     other = tmp_path / "other"
-    synth.synthesize(models, other, "test", n_images=1, seed=4, objects_per_image=(3, 4), width=W, height=H, progress=False)
+    synth.synthesize(
+        models, other, "test", n_images=1, seed=4, objects_per_image=(3, 4), width=W, height=H, progress=False
+    )
     assert _tree_bytes(other)["test/000000/rgb/000000.png"] != ref["test/000000/rgb/000000.png"]
     with pytest.raises(InputError, match="other settings"):  # resuming with another seed is refused
-        synth.synthesize(models, other, "test", n_images=2, seed=5, objects_per_image=(3, 4), width=W, height=H, progress=False)
+        synth.synthesize(
+            models, other, "test", n_images=2, seed=5, objects_per_image=(3, 4), width=W, height=H, progress=False
+        )
 
 
 def test_scenes_split_at_images_per_scene_and_train_has_no_targets(models, tmp_path, monkeypatch):
     monkeypatch.setattr(synth, "IMAGES_PER_SCENE", 2)
-    s = synth.synthesize(models, tmp_path / "t", "train", n_images=3, seed=0, objects_per_image=(1, 2), width=64, height=48, progress=False)
+    s = synth.synthesize(
+        models,
+        tmp_path / "t",
+        "train",
+        n_images=3,
+        seed=0,
+        objects_per_image=(1, 2),
+        width=64,
+        height=48,
+        progress=False,
+    )
     assert s.n_scenes == 2
     assert sorted(p.name for p in (tmp_path / "t" / "train").iterdir() if p.is_dir()) == ["000000", "000001"]
     assert not (tmp_path / "t" / "test_targets_bop19.json").exists()
@@ -273,8 +312,28 @@ def test_cli_and_user_backgrounds(models, tmp_path):
     bgdir = tmp_path / "bg"
     bgdir.mkdir()
     cv2.imwrite(str(bgdir / "a.png"), np.full((50, 70, 3), (0, 0, 255), np.uint8))  # pure red (BGR)
-    rc = main(["synth", "--models", str(models), "--out", str(tmp_path / "c"), "--split", "train", "--images", "2",
-               "--objects-per-image", "1-1", "--width", "64", "--height", "48", "--backgrounds", str(bgdir), "--no-progress"])
+    rc = main(
+        [
+            "synth",
+            "--models",
+            str(models),
+            "--out",
+            str(tmp_path / "c"),
+            "--split",
+            "train",
+            "--images",
+            "2",
+            "--objects-per-image",
+            "1-1",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--backgrounds",
+            str(bgdir),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     from scflow.bop.images import read_depth, read_rgb
 
@@ -391,17 +450,37 @@ def test_cli_warns_objects_that_cannot_fit_the_camera_distances(tmp_path, capsys
     trimesh.creation.box((0.0254, 0.00635, 0.0508)).export(m / "domino.obj")
     trimesh.creation.box((0.06, 0.05, 0.04)).export(m / "box.obj")
     models = tmp_path / "models"
-    assert main(["models", "import", str(m / "duck.obj"), str(m / "domino.obj"), str(m / "box.obj"), "--out",
-                 str(models), "--scale", "1000", "--diameter", "domino.obj=12"]) == 0
+    assert (
+        main(
+            [
+                "models",
+                "import",
+                str(m / "duck.obj"),
+                str(m / "domino.obj"),
+                str(m / "box.obj"),
+                "--out",
+                str(models),
+                "--scale",
+                "1000",
+                "--diameter",
+                "domino.obj=12",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
-    assert main(["synth", "--models", str(models), "--out", str(tmp_path / "data"), "--images", "0",
-                 "--no-progress"]) == 0
+    assert (
+        main(["synth", "--models", str(models), "--out", str(tmp_path / "data"), "--images", "0", "--no-progress"]) == 0
+    )
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 2, err
-    assert err[0].startswith("warning: obj 1 (diameter 1921 mm) is 3688 px across at the nearest camera distance "
-                             "(300 mm; 1106 px at 1000 mm), more than the 640x480 frame")
-    assert err[1].startswith("warning: obj 2 (diameter 12 mm) is only 6.9 px across at the farthest camera "
-                             "distance (1000 mm), under 10 px")
+    assert err[0].startswith(
+        "warning: obj 1 (diameter 1921 mm) is 3688 px across at the nearest camera distance "
+        "(300 mm; 1106 px at 1000 mm), more than the 640x480 frame"
+    )
+    assert err[1].startswith(
+        "warning: obj 2 (diameter 12 mm) is only 6.9 px across at the farthest camera distance (1000 mm), under 10 px"
+    )
     assert all("scflow models import --scale" in ln for ln in err)
     # the shipped demo objects fit the default camera: `make demo` stays quiet
     from scflow.assets import demo_models_dir

@@ -1,4 +1,5 @@
 """Training data pipeline and loop: pure-function sampling, crops, resume exactness, NaN stop, CLI, learning."""
+
 from __future__ import annotations
 
 import csv
@@ -24,10 +25,21 @@ def _make_models(d):
     d.mkdir(parents=True, exist_ok=True)
     tm = trimesh.creation.box(extents=(90.0, 60.0, 36.0)).subdivide().subdivide().subdivide()
     v = np.asarray(tm.vertices, np.float32)
-    c = np.stack([0.5 + 0.5 * np.sin(v[:, 0] / 9.0), 0.5 + 0.5 * np.cos(v[:, 1] / 7.0 + v[:, 2] / 11.0),
-                  np.clip((v[:, 2] + 18) / 36, 0, 1)], 1).astype(np.float32)
-    mesh = Mesh(vertices=v, faces=np.asarray(tm.faces, np.int64),
-                normals=np.asarray(tm.vertex_normals, np.float32), colors=c, name="block")
+    c = np.stack(
+        [
+            0.5 + 0.5 * np.sin(v[:, 0] / 9.0),
+            0.5 + 0.5 * np.cos(v[:, 1] / 7.0 + v[:, 2] / 11.0),
+            np.clip((v[:, 2] + 18) / 36, 0, 1),
+        ],
+        1,
+    ).astype(np.float32)
+    mesh = Mesh(
+        vertices=v,
+        faces=np.asarray(tm.faces, np.int64),
+        normals=np.asarray(tm.vertex_normals, np.float32),
+        colors=c,
+        name="block",
+    )
     save_ply(mesh, d / "obj_000001.ply")
     save_models_info(d / "models_info.json", {1: compute_model_info(mesh)})
     return d
@@ -53,8 +65,13 @@ def _pipeline(root, split="train", seed=0, augment=True, cache_mb=0.0):
     dss, srcs = open_sources([root], split)
     objs, meshes = build_objects(dss, None, tc.n_points)
     idx = build_index(srcs, objs.obj_ids)
-    return (CropDataset(srcs, idx, objs, mcfg.crop_size, tc, seed, augment=augment, cache_mb=cache_mb),
-            objs, meshes, mcfg, tc)
+    return (
+        CropDataset(srcs, idx, objs, mcfg.crop_size, tc, seed, augment=augment, cache_mb=cache_mb),
+        objs,
+        meshes,
+        mcfg,
+        tc,
+    )
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -108,9 +125,13 @@ def test_the_image_cache_changes_no_sample_and_keeps_to_its_budget(dataset_root)
         a, b = plain[k], cached[k]
         assert all(torch.equal(a[n], b[n]) for n in a), k
     c = cached.images
-    n_img = len({(int(s), int(sc), int(im)) for s, sc, im in zip(plain.index.source, plain.index.scene, plain.index.image)})
+    n_img = len(
+        {(int(s), int(sc), int(im)) for s, sc, im in zip(plain.index.source, plain.index.scene, plain.index.image)}
+    )
     assert 0 < len(c._rgb) <= n_img and len(c._mask) > 0 and len(c._union) > 0
-    assert c.used == sum(v.nbytes for v in c._rgb.values()) + sum(v[1].nbytes for t in (c._mask, c._union) for v in t.values())
+    assert c.used == sum(v.nbytes for v in c._rgb.values()) + sum(
+        v[1].nbytes for t in (c._mask, c._union) for v in t.values()
+    )
     # A mask costs 1 bit per pixel in memory.
     shape, bits = next(iter(c._mask.values()))
     assert bits.nbytes == -(-shape[0] * shape[1] // 8)
@@ -142,7 +163,7 @@ def test_sample_geometry_is_consistent(dataset_root):
     assert float(ang.mean()) > 5.0 and float(dt.mean()) > 10.0  # the noise is really there
     # The rendered object at T0 lies inside the crop (the box is built from the pseudo initial pose).
     ren = r.render(b["obj_id"].tolist(), b["T0"], b["K"], (mcfg.crop_size,) * 2)
-    assert bool((ren.mask.flatten(1).sum(1) > 0.1 * mcfg.crop_size ** 2).all())
+    assert bool((ren.mask.flatten(1).sum(1) > 0.1 * mcfg.crop_size**2).all())
     assert b["real"].shape == (16, 3, 64, 64) and 0.0 <= float(b["real"].min()) and float(b["real"].max()) <= 1.0
 
 
@@ -156,7 +177,7 @@ def test_shading_augmentation_closed_form_and_replay():
     img = rng.random((32, 32, 3), dtype=np.float32) * 0.5
     assert np.allclose(shade_lighting(img, np.zeros(9), 1.0), img, atol=1e-6)
     assert np.allclose(shade_lighting(img, np.full(9, np.log(1.5)), 1.0), img * 1.5, atol=1e-5)
-    assert np.allclose(shade_lighting(img, np.zeros(9), 2.0), img ** 2, atol=1e-6)
+    assert np.allclose(shade_lighting(img, np.zeros(9), 2.0), img**2, atol=1e-6)
     left_lit = shade_lighting(np.full((32, 32, 3), 0.5, np.float32), np.log([2, 1, 0.5] * 3), 1.0)
     assert left_lit[:, 0].mean() > 0.9 and left_lit[:, -1].mean() < 0.3  # a light from the left
     off, never, always = AugmentParams(), AugmentParams(p_shading=1e-12), AugmentParams(p_shading=1.0)
@@ -187,8 +208,17 @@ def test_augmentation_is_seeded_and_bounded():
 def _opts(root, out, **kw):
     from scflow.train import TrainOptions
 
-    base = dict(data=[str(root)], out=str(out), config="tiny", steps=6, batch_size=2, log_every=1,
-                progress=False, renderer="torch", checkpoint_every=100)
+    base = dict(
+        data=[str(root)],
+        out=str(out),
+        config="tiny",
+        steps=6,
+        batch_size=2,
+        log_every=1,
+        progress=False,
+        renderer="torch",
+        checkpoint_every=100,
+    )
     base.update(kw)
     return TrainOptions(**base)
 
@@ -254,8 +284,26 @@ def test_cli_train_writes_checkpoint_for_refine(dataset_root, tmp_path, one_thre
     from scflow.checkpoint import load_model_for_inference
     from scflow.cli import main
 
-    rc = main(["train", "--data", str(dataset_root), "--config", "tiny", "--out", str(tmp_path / "run"),
-               "--steps", "2", "--batch-size", "2", "--renderer", "torch", "--no-progress", "--seed", "3"])
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(dataset_root),
+            "--config",
+            "tiny",
+            "--out",
+            str(tmp_path / "run"),
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--renderer",
+            "torch",
+            "--no-progress",
+            "--seed",
+            "3",
+        ]
+    )
     assert rc == 0 and "trained to step 2" in capsys.readouterr().out
     model, cfg, meta = load_model_for_inference(tmp_path / "run", "cpu")
     assert meta.object_ids == [1] and meta.step == 2 and not meta.symmetric[0]
@@ -270,9 +318,31 @@ def test_overrides_reach_the_checkpoint_and_resume_refuses_other_ones(dataset_ro
     from scflow.cli import main
     from scflow.train import train
 
-    rc = main(["train", "--data", str(dataset_root), "--config", "tiny", "--out", str(tmp_path / "cli"),
-               "--steps", "2", "--batch-size", "2", "--renderer", "torch", "--no-progress", "--lr", "1e-3",
-               "--lookup", "free", "--pose", "pnp", "--novel-objects"])
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(dataset_root),
+            "--config",
+            "tiny",
+            "--out",
+            str(tmp_path / "cli"),
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--renderer",
+            "torch",
+            "--no-progress",
+            "--lr",
+            "1e-3",
+            "--lookup",
+            "free",
+            "--pose",
+            "pnp",
+            "--novel-objects",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     _, cfg, meta = load_checkpoint(tmp_path / "cli" / "last", "cpu")
     assert (cfg.lookup, cfg.pose, meta.train_config["lr"], meta.novel_objects) == ("free", "pnp", 1e-3, True)
@@ -283,10 +353,12 @@ def test_overrides_reach_the_checkpoint_and_resume_refuses_other_ones(dataset_ro
     train(_opts(dataset_root, tmp_path / "r", **kw))
     rows = list(csv.DictReader(open(tmp_path / "r" / "metrics.csv")))
     assert float(rows[-1]["pose"]) == 0.0 and math.isfinite(float(rows[-1]["add_mm"]))
-    for bad, needle in (({"model_overrides": {"lookup": "free"}}, r"--lookup: .*lookup='shape', got 'free'"),
-                        ({"model_overrides": {"pose": "regressor"}}, r"--pose: .*pose='pnp'"),
-                        ({"overrides": {"lr": 2e-3}}, r"--lr: .*lr=0.001, got 0.002"),
-                        ({"config": "cpu"}, r"--config: .*'tiny' preset")):
+    for bad, needle in (
+        ({"model_overrides": {"lookup": "free"}}, r"--lookup: .*lookup='shape', got 'free'"),
+        ({"model_overrides": {"pose": "regressor"}}, r"--pose: .*pose='pnp'"),
+        ({"overrides": {"lr": 2e-3}}, r"--lr: .*lr=0.001, got 0.002"),
+        ({"config": "cpu"}, r"--config: .*'tiny' preset"),
+    ):
         with pytest.raises(InputError, match=needle):
             train(_opts(dataset_root, tmp_path / "r", **{**kw, "resume": True, "stop_after": None, **bad}))
     assert json.loads((tmp_path / "r" / "last.json").read_text())["step"] == 2  # refused runs changed nothing
@@ -313,15 +385,25 @@ def test_training_reduces_pose_error_on_heldout_crops(dataset_root, tmp_path, on
     ds, objs, meshes, mcfg, tc = _pipeline(dataset_root, "test", seed=999, augment=False)
     batches = heldout_batches(ds, 32, 8)
     rend = renderer_for(objs, meshes, "torch")
-    res = train(_opts(dataset_root, tmp_path / "L", steps=500, batch_size=4, log_every=50,
-                      overrides={"lr": 2e-3, "w_flow": 1.0, "w_mask": 0.0}))
+    res = train(
+        _opts(
+            dataset_root,
+            tmp_path / "L",
+            steps=500,
+            batch_size=4,
+            log_every=50,
+            overrides={"lr": 2e-3, "w_flow": 1.0, "w_mask": 0.0},
+        )
+    )
     model, cfg, _ = load_checkpoint(tmp_path / "L" / "last", "cpu")
     after = evaluate(model, batches, rend, objs, cfg, "cpu")
     torch.manual_seed(0)
     before = evaluate(SCFlow(cfg), batches, rend, objs, cfg, "cpu")
-    print(f"held-out: ADD init {after['add0_mm']:.1f} mm, untrained {before['add_mm']:.1f}, trained "
-          f"{after['add_mm']:.1f}; EPE zero-flow {after['epe0_px']:.2f} px, untrained {before['epe_px']:.2f}, "
-          f"trained {after['epe_px']:.2f} ({res.seconds:.0f} s)")
+    print(
+        f"held-out: ADD init {after['add0_mm']:.1f} mm, untrained {before['add_mm']:.1f}, trained "
+        f"{after['add_mm']:.1f}; EPE zero-flow {after['epe0_px']:.2f} px, untrained {before['epe_px']:.2f}, "
+        f"trained {after['epe_px']:.2f} ({res.seconds:.0f} s)"
+    )
     assert after["add0_mm"] == pytest.approx(before["add0_mm"])
     assert after["epe_px"] < 0.8 * min(after["epe0_px"], before["epe_px"])
     assert after["add_mm"] < after["add0_mm"]
@@ -348,12 +430,23 @@ def test_finetuning_a_pretrained_tiny_refiner_reduces_pose_error(dataset_root, t
     rend = renderer_for(objs, meshes, "torch")
     pre, pcfg, _ = load_checkpoint(TINY_PRETRAINED, "cpu")
     before = evaluate(pre, batches, rend, objs, pcfg, "cpu")
-    res = train(_opts(dataset_root, tmp_path / "F", steps=FINETUNE_STEPS, batch_size=4, log_every=50,
-                      init_from=str(TINY_PRETRAINED), overrides=dict(FINETUNE_SET)))
+    res = train(
+        _opts(
+            dataset_root,
+            tmp_path / "F",
+            steps=FINETUNE_STEPS,
+            batch_size=4,
+            log_every=50,
+            init_from=str(TINY_PRETRAINED),
+            overrides=dict(FINETUNE_SET),
+        )
+    )
     model, cfg, _ = load_checkpoint(tmp_path / "F" / "last", "cpu")
     after = evaluate(model, batches, rend, objs, cfg, "cpu")
-    print(f"held-out: ADD init {after['add0_mm']:.1f} mm, pretrained {before['add_mm']:.1f}, fine-tuned "
-          f"{after['add_mm']:.1f}; EPE {before['epe_px']:.2f} -> {after['epe_px']:.2f} px ({res.seconds:.0f} s)")
+    print(
+        f"held-out: ADD init {after['add0_mm']:.1f} mm, pretrained {before['add_mm']:.1f}, fine-tuned "
+        f"{after['add_mm']:.1f}; EPE {before['epe_px']:.2f} -> {after['epe_px']:.2f} px ({res.seconds:.0f} s)"
+    )
     assert after["add_mm"] < 0.9 * after["add0_mm"]
     assert after["add_mm"] < before["add_mm"]
 
@@ -420,17 +513,22 @@ def test_init_from_another_crop_size_keeps_what_the_pose_head_computes(one_threa
     assert torch.allclose(x3.flatten(1) @ w3.T, x.flatten(1) @ w.T, atol=1e-5)
     # and the model runs at its own crop size
     B, S = 2, 128
-    out = big(torch.rand(B, 3, S, S), torch.rand(B, 3, S, S), torch.full((B, S, S), 500.0),
-              torch.tensor([[200.0, 0, 64], [0, 200.0, 64], [0, 0, 1]]).expand(B, 3, 3),
-              torch.eye(4).expand(B, 4, 4).clone().index_put_((torch.arange(B), torch.tensor([2, 2]), torch.tensor([3, 3])),
-                                                              torch.tensor([500.0, 500.0])),
-              torch.zeros(B, dtype=torch.long))
+    out = big(
+        torch.rand(B, 3, S, S),
+        torch.rand(B, 3, S, S),
+        torch.full((B, S, S), 500.0),
+        torch.tensor([[200.0, 0, 64], [0, 200.0, 64], [0, 0, 1]]).expand(B, 3, 3),
+        torch.eye(4)
+        .expand(B, 4, 4)
+        .clone()
+        .index_put_((torch.arange(B), torch.tensor([2, 2]), torch.tensor([3, 3])), torch.tensor([500.0, 500.0])),
+        torch.zeros(B, dtype=torch.long),
+    )
     assert out["poses"][-1].shape == (B, 4, 4) and torch.isfinite(out["poses"][-1]).all()
 
 
 # ------------------------------------------------------------------------------------------ validation
-def test_validation_in_the_loop_logs_both_protocols_keeps_best_and_survives_resume(dataset_root, tmp_path,
-                                                                                    one_thread):
+def test_validation_in_the_loop_logs_both_protocols_keeps_best_and_survives_resume(dataset_root, tmp_path, one_thread):
     from scflow import checkpoint as ckpt
     from scflow.train import train
     from scflow.validate import HeldOut
@@ -488,8 +586,9 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
     assert all(torch.equal(v, want[k]) for k, v in model.state_dict().items())
 
 
-def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(dataset_root, tmp_path, monkeypatch,
-                                                                           capsys, one_thread):
+def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(
+    dataset_root, tmp_path, monkeypatch, capsys, one_thread
+):
     import scflow.train as T
     from scflow.cli import main
 
@@ -503,8 +602,24 @@ def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(data
 
     monkeypatch.setattr(T, "compute_loss", loss_then_ctrl_c)
     out = tmp_path / "run"
-    rc = main(["train", "--data", str(dataset_root), "--config", "tiny", "--out", str(out), "--steps", "6",
-               "--batch-size", "2", "--renderer", "torch", "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(dataset_root),
+            "--config",
+            "tiny",
+            "--out",
+            str(out),
+            "--steps",
+            "6",
+            "--batch-size",
+            "2",
+            "--renderer",
+            "torch",
+            "--no-progress",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 130
     assert f"interrupted; checkpointed at step 2 ({out / 'last'}.json): rerun the same command with --resume" in err

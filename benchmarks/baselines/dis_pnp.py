@@ -24,6 +24,7 @@ were chosen on the shipped demo split (scflow.assets.demo_dataset_dir), not on t
 
 `evaluate` writes benchmarks/baselines/results.json and results.md (CSVs and reports under --work).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -87,20 +88,24 @@ def local_contrast(grey: np.ndarray, sigma: float, floor: float = 4.0) -> np.nda
     return np.clip((x - mu) / sd * 40.0 + 128.0, 0, 255).astype(np.uint8)
 
 
-def flow_pair(render_rgb: np.ndarray, mask: np.ndarray, real_rgb: np.ndarray, params: Params,
-              crop_px_per_image_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def flow_pair(
+    render_rgb: np.ndarray, mask: np.ndarray, real_rgb: np.ndarray, params: Params, crop_px_per_image_px: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """The two grey (S,S) uint8 images DIS sees: the render (blurred by params.render_blur_px image px,
     i.e. that times crop_px_per_image_px crop px; pasted over the real crop with background="real", else
     on black) and the real crop, both locally contrast-normalised when params.lcn_sigma > 0. Why each
     step: the module docstring (a render's sharp edges, black background and shading bias DIS)."""
     if params.render_blur_px > 0:
-        render_rgb = cv2.GaussianBlur(np.ascontiguousarray(render_rgb), (0, 0),
-                                      params.render_blur_px * crop_px_per_image_px)
+        render_rgb = cv2.GaussianBlur(
+            np.ascontiguousarray(render_rgb), (0, 0), params.render_blur_px * crop_px_per_image_px
+        )
     ren, real = to_grey(render_rgb), to_grey(real_rgb)
     if params.background == "real":
         ren = np.where(mask, ren, real)
-    return (local_contrast(ren, params.lcn_sigma, params.lcn_floor),
-            local_contrast(real, params.lcn_sigma, params.lcn_floor))
+    return (
+        local_contrast(ren, params.lcn_sigma, params.lcn_floor),
+        local_contrast(real, params.lcn_sigma, params.lcn_floor),
+    )
 
 
 def fb_consistent(fwd: np.ndarray, bwd: np.ndarray, tol: float) -> np.ndarray:
@@ -108,13 +113,20 @@ def fb_consistent(fwd: np.ndarray, bwd: np.ndarray, tol: float) -> np.ndarray:
     there and back lands within tol px of the start (|fwd(p) + bwd(p + fwd(p))| <= tol)."""
     S0, S1 = fwd.shape[:2]
     gx, gy = np.meshgrid(np.arange(S1, dtype=np.float32), np.arange(S0, dtype=np.float32))
-    back = cv2.remap(bwd, gx + fwd[..., 0], gy + fwd[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=(1e4, 1e4))
+    back = cv2.remap(
+        bwd,
+        gx + fwd[..., 0],
+        gy + fwd[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(1e4, 1e4),
+    )
     return np.linalg.norm(fwd + back, axis=2) <= tol
 
 
-def flow_correspondences(flow: np.ndarray, X: np.ndarray, mask: np.ndarray, M: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def flow_correspondences(
+    flow: np.ndarray, X: np.ndarray, mask: np.ndarray, M: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """flow (S,S,2) render -> real crop (DIS: render(v,u) ~ real(v + dv, u + du)), X (S,S,3) model points
     of the render, mask (S,S) bool silhouette, M (3,3) image px -> crop px
     -> (points3d (n,3) model mm, points2d (n,2) full-image px), float64."""
@@ -127,8 +139,9 @@ def flow_correspondences(flow: np.ndarray, X: np.ndarray, mask: np.ndarray, M: n
     return X[vv, uu].astype(np.float64)[keep], uv_img[keep]
 
 
-def pnp_refine(p3: np.ndarray, p2: np.ndarray, K: np.ndarray, T: np.ndarray, params: Params,
-               rng: np.random.Generator) -> tuple[np.ndarray | None, int]:
+def pnp_refine(
+    p3: np.ndarray, p2: np.ndarray, K: np.ndarray, T: np.ndarray, params: Params, rng: np.random.Generator
+) -> tuple[np.ndarray | None, int]:
     """RANSAC-PnP (iterative, started at T (4,4)) on (n,3) model mm / (n,2) image px with the full K
     -> (new pose (4,4) float64 or None, inlier count). None for too few points or inliers, an OpenCV
     failure, a non-finite pose or one behind the camera."""
@@ -142,9 +155,18 @@ def pnp_refine(p3: np.ndarray, p2: np.ndarray, K: np.ndarray, T: np.ndarray, par
     tvec0 = np.ascontiguousarray(T[:3, 3], dtype=np.float64).reshape(3, 1)
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            np.ascontiguousarray(p3), np.ascontiguousarray(p2), np.asarray(K, np.float64), None,
-            rvec0.copy(), tvec0.copy(), useExtrinsicGuess=True, iterationsCount=params.ransac_iters,
-            reprojectionError=params.reproj_px, confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
+            np.ascontiguousarray(p3),
+            np.ascontiguousarray(p2),
+            np.asarray(K, np.float64),
+            None,
+            rvec0.copy(),
+            tvec0.copy(),
+            useExtrinsicGuess=True,
+            iterationsCount=params.ransac_iters,
+            reprojectionError=params.reproj_px,
+            confidence=0.99,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
     except cv2.error:
         return None, 0
     n_in = 0 if inl is None else len(inl)
@@ -182,8 +204,9 @@ class DisPnP:
             self.renderer.add_mesh(o, mesh)
             self._points[o] = torch.from_numpy(mesh.sample_points(1000, seed=0))
 
-    def refine_image(self, image: np.ndarray, K: np.ndarray, obj_ids: list[int], T0: np.ndarray
-                     ) -> tuple[np.ndarray, list[str | None], list[int]]:
+    def refine_image(
+        self, image: np.ndarray, K: np.ndarray, obj_ids: list[int], T0: np.ndarray
+    ) -> tuple[np.ndarray, list[str | None], list[int]]:
         """image (H,W,3) uint8, K (3,3), N obj_ids, T0 (N,4,4) mm -> (poses (N,4,4) float64, reason per
         instance it was passed through unchanged or None, PnP updates accepted per instance)."""
         from scflow.crop import crop_images, crop_transform
@@ -237,8 +260,9 @@ class DisPnP:
         return T, reasons, updates
 
 
-def refine_estimates(split, models_dir, estimates: list, params: Params | None = None, warmup: bool = True,
-                     log=print) -> tuple[list, dict]:
+def refine_estimates(
+    split, models_dir, estimates: list, params: Params | None = None, warmup: bool = True, log=print
+) -> tuple[list, dict]:
     """Refine BOP19 `PoseEstimate` rows image by image -> (refined rows in input order, summary).
 
     time of each output row = its image's refinement wall time in s (crop, render, flow, PnP; not image
@@ -278,10 +302,16 @@ def refine_estimates(split, models_dir, estimates: list, params: Params | None =
             else:
                 n_upd += upd[j]
                 out[r] = replace(e, R=T[j, :3, :3].copy(), t=T[j, :3, 3].copy(), time=dt)
-    summary = {"images": len(by_image), "instances": len(estimates), "passed_through": n_pass,
-               "pnp_updates": n_upd, "ms_per_object": float(np.median(per_obj_ms)) if per_obj_ms else None,
-               "cpu_ms_per_object": float(np.median(per_obj_cpu_ms)) if per_obj_cpu_ms else None,
-               "ms_per_object_mean": float(1000.0 * total / max(1, len(estimates))), "seconds": total}
+    summary = {
+        "images": len(by_image),
+        "instances": len(estimates),
+        "passed_through": n_pass,
+        "pnp_updates": n_upd,
+        "ms_per_object": float(np.median(per_obj_ms)) if per_obj_ms else None,
+        "cpu_ms_per_object": float(np.median(per_obj_cpu_ms)) if per_obj_cpu_ms else None,
+        "ms_per_object_mean": float(1000.0 * total / max(1, len(estimates))),
+        "seconds": total,
+    }
     return out, summary
 
 
@@ -309,25 +339,40 @@ def cmd_refine(args) -> int:
     params = replace(params_from(args), **VARIANTS[args.variant])
     refined, summary = refine_estimates(split, ds.models_dir, init, params, log=lambda m: print(m, file=sys.stderr))
     write_results_csv(args.out, refined)
-    print(f"refined {summary['instances'] - summary['passed_through']} of {summary['instances']} instances in "
-          f"{summary['images']} images ({summary['ms_per_object']:.1f} ms/object median) -> {args.out}",
-          file=sys.stderr)
+    print(
+        f"refined {summary['instances'] - summary['passed_through']} of {summary['instances']} instances in "
+        f"{summary['images']} images ({summary['ms_per_object']:.1f} ms/object median) -> {args.out}",
+        file=sys.stderr,
+    )
     return 0
 
 
 def _metrics(report: dict) -> dict:
     ov = report.get("overall", {})
-    return {"add_0.1d": ov.get("add_0.1d"), "ar": ov.get("ar"), "ar_vsd": ov.get("ar_vsd"),
-            "ar_mssd": ov.get("ar_mssd"), "ar_mspd": ov.get("ar_mspd")}
+    return {
+        "add_0.1d": ov.get("add_0.1d"),
+        "ar": ov.get("ar"),
+        "ar_vsd": ov.get("ar_vsd"),
+        "ar_mssd": ov.get("ar_mssd"),
+        "ar_mspd": ov.get("ar_mspd"),
+    }
 
 
 def git_commit() -> tuple[str | None, bool | None]:
     """(HEAD commit, whether the work tree has uncommitted changes), None where git cannot tell."""
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                              timeout=30).stdout.strip() or None
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True,
-                               timeout=60).stdout.strip() != ""
+        head = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=30
+            ).stdout.strip()
+            or None
+        )
+        dirty = (
+            subprocess.run(
+                ["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=60
+            ).stdout.strip()
+            != ""
+        )
         return head, dirty
     except (OSError, subprocess.SubprocessError):
         return None, None
@@ -386,8 +431,20 @@ def cmd_evaluate(args) -> int:
     runs = []
     for proto in args.protocols.split(","):
         init_csv = work / f"{proto}_init.csv"
-        code = scflow_main(["perturb", str(data), "--split", args.split, "--out", str(init_csv),
-                            "--protocol", proto, "--seed", str(args.seed)])
+        code = scflow_main(
+            [
+                "perturb",
+                str(data),
+                "--split",
+                args.split,
+                "--out",
+                str(init_csv),
+                "--protocol",
+                proto,
+                "--seed",
+                str(args.seed),
+            ]
+        )
         if code != 0:
             return code
         init = read_results_csv(init_csv)
@@ -395,29 +452,53 @@ def cmd_evaluate(args) -> int:
         for var in variants:
             params = replace(base, **VARIANTS[var])
             t0 = time.perf_counter()
-            refined, summary = refine_estimates(split, ds.models_dir, init, params,
-                                                log=lambda m: print(m, file=sys.stderr))
+            refined, summary = refine_estimates(
+                split, ds.models_dir, init, params, log=lambda m: print(m, file=sys.stderr)
+            )
             wall = time.perf_counter() - t0
             write_results_csv(work / f"{proto}_{var}_refined.csv", refined)
             rep1 = _metrics(evaluate(data, args.split, refined, out_json=work / f"{proto}_{var}_report_refined.json"))
-            run = {"protocol": proto, "variant": var, "params": vars(params),
-                   "noise": dict(zip(("rot_std_deg", "xy_std_mm", "z_std_mm"), PROTOCOLS[proto])),
-                   "initial": rep0, "refined": rep1, **summary, "refine_wall_s": wall}
+            run = {
+                "protocol": proto,
+                "variant": var,
+                "params": vars(params),
+                "noise": dict(zip(("rot_std_deg", "xy_std_mm", "z_std_mm"), PROTOCOLS[proto])),
+                "initial": rep0,
+                "refined": rep1,
+                **summary,
+                "refine_wall_s": wall,
+            }
             runs.append(run)
-            print(f"{proto} / {var}: ADD(-S)-0.1d {rep0['add_0.1d']:.3f} -> {rep1['add_0.1d']:.3f}, "
-                  f"AR {rep0['ar']:.3f} -> {rep1['ar']:.3f}, {run['ms_per_object']:.1f} ms/object", flush=True)
+            print(
+                f"{proto} / {var}: ADD(-S)-0.1d {rep0['add_0.1d']:.3f} -> {rep1['add_0.1d']:.3f}, "
+                f"AR {rep0['ar']:.3f} -> {rep1['ar']:.3f}, {run['ms_per_object']:.1f} ms/object",
+                flush=True,
+            )
     commit, dirty = git_commit()
     changed = source_digests() != digests
     if changed:
-        print("warning: scflow source files changed during the run; the numbers may not match the digests",
-              file=sys.stderr)
-    res = {"method": "DIS optical flow (OpenCV, MEDIUM) + RANSAC-PnP (iterative, extrinsic guess), learning-free",
-           "data": str(data), "split": args.split, "seed": args.seed, "params": vars(base),
-           "variants": {v: VARIANTS[v] for v in variants}, "runs": runs, "hardware": describe(),
-           "commit": commit, "uncommitted_changes": dirty, "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
-           "scflow_package": str(Path(scflow.__file__).parent), "source_sha256": digests,
-           "sources_changed_during_run": changed, "note": args.note,
-           "command": " ".join(["python", os.path.relpath(__file__, REPO), *sys.argv[1:]])}
+        print(
+            "warning: scflow source files changed during the run; the numbers may not match the digests",
+            file=sys.stderr,
+        )
+    res = {
+        "method": "DIS optical flow (OpenCV, MEDIUM) + RANSAC-PnP (iterative, extrinsic guess), learning-free",
+        "data": str(data),
+        "split": args.split,
+        "seed": args.seed,
+        "params": vars(base),
+        "variants": {v: VARIANTS[v] for v in variants},
+        "runs": runs,
+        "hardware": describe(),
+        "commit": commit,
+        "uncommitted_changes": dirty,
+        "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
+        "scflow_package": str(Path(scflow.__file__).parent),
+        "source_sha256": digests,
+        "sources_changed_during_run": changed,
+        "note": args.note,
+        "command": " ".join(["python", os.path.relpath(__file__, REPO), *sys.argv[1:]]),
+    }
     write_json_atomic(out / "results.json", res)
     write_text_atomic(out / "results.md", format_md(res))
     print(f"wrote {out / 'results.json'} and results.md")
@@ -430,38 +511,54 @@ def format_md(res: dict) -> str:
 
     hw = res["hardware"]
     p = res["params"]
-    lines = [f"# Learning-free baseline: DIS flow + RANSAC-PnP on {res['data']} ({res['split']})", "",
-             f"{res['method']}: {p['iters']} iterations, crop {p['crop_size']}^2 at {p['crop_scale']}x the "
-             f"projected box, PnP {p['reproj_px']:g} px / {p['ransac_iters']} RANSAC iterations / <= "
-             f"{p['max_points']} correspondences. Initial poses: `scflow perturb --seed {res['seed']}` "
-             "under each protocol (scflow/protocols.py). Scores: `scflow.eval.api.evaluate` (BOP19 rules).", "",
-             "Variants: `robust` (default) pastes the render over the real crop, blurs it by "
-             f"{p['render_blur_px']:g} image px, normalises both images' local contrast (sigma {p['lcn_sigma']:g} px) "
-             f"and keeps only pixels passing a {p['fb_px']:g} px forward-backward check; `plain` is grey render "
-             "on black vs grey real crop with none of these.", "",
-             "| protocol | noise (deg / xy mm / z mm) | variant | instances | ADD(-S)-0.1d initial | refined | "
-             "AR initial | refined | ms/object wall (median over images) | ms/object CPU |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Learning-free baseline: DIS flow + RANSAC-PnP on {res['data']} ({res['split']})",
+        "",
+        f"{res['method']}: {p['iters']} iterations, crop {p['crop_size']}^2 at {p['crop_scale']}x the "
+        f"projected box, PnP {p['reproj_px']:g} px / {p['ransac_iters']} RANSAC iterations / <= "
+        f"{p['max_points']} correspondences. Initial poses: `scflow perturb --seed {res['seed']}` "
+        "under each protocol (scflow/protocols.py). Scores: `scflow.eval.api.evaluate` (BOP19 rules).",
+        "",
+        "Variants: `robust` (default) pastes the render over the real crop, blurs it by "
+        f"{p['render_blur_px']:g} image px, normalises both images' local contrast (sigma {p['lcn_sigma']:g} px) "
+        f"and keeps only pixels passing a {p['fb_px']:g} px forward-backward check; `plain` is grey render "
+        "on black vs grey real crop with none of these.",
+        "",
+        "| protocol | noise (deg / xy mm / z mm) | variant | instances | ADD(-S)-0.1d initial | refined | "
+        "AR initial | refined | ms/object wall (median over images) | ms/object CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["runs"]:
         n = r["noise"]
-        lines.append(f"| {r['protocol']} | {n['rot_std_deg']:g} / {n['xy_std_mm']:g} / {n['z_std_mm']:g} | "
-                     f"{r['variant']} | {r['instances']} | {f3(r['initial']['add_0.1d'])} | "
-                     f"{f3(r['refined']['add_0.1d'])} | {f3(r['initial']['ar'])} | {f3(r['refined']['ar'])} | "
-                     f"{r['ms_per_object']:.1f} | {r['cpu_ms_per_object']:.1f} |")
+        lines.append(
+            f"| {r['protocol']} | {n['rot_std_deg']:g} / {n['xy_std_mm']:g} / {n['z_std_mm']:g} | "
+            f"{r['variant']} | {r['instances']} | {f3(r['initial']['add_0.1d'])} | "
+            f"{f3(r['refined']['add_0.1d'])} | {f3(r['initial']['ar'])} | {f3(r['refined']['ar'])} | "
+            f"{r['ms_per_object']:.1f} | {r['cpu_ms_per_object']:.1f} |"
+        )
     lines += ["", "AR components, initial -> refined:", ""]
     for r in res["runs"]:
         a, b = r["initial"], r["refined"]
-        lines.append(f"- {r['protocol']} / {r['variant']}: " + ", ".join(
-            f"{k[3:].upper()} {f3(a[k])} -> {f3(b[k])}" for k in ("ar_vsd", "ar_mssd", "ar_mspd")))
-    lines += ["", "Timing: wall time per image of crop + render + DIS + PnP (image loading excluded), divided by "
-              "its instances; median over the images, after one untimed warm-up image, in the same process, "
-              "one thread for torch, OpenCV and Mesa's llvmpipe (LP_NUM_THREADS=1); CPU = the process's CPU time "
-              "over the same span (the machine was shared with other jobs, see the load average, so wall time "
-              "overstates the cost).", "",
-              f"Hardware: {hw.get('cpu')}, {hw.get('cpu_count')} cores, torch {hw.get('torch')}, "
-              f"OpenCV {hw.get('opencv')}, GPU {hw.get('gpu')}, load average at the end {hw.get('load_average')}.", "",
-              f"Commit: {res['commit']}{' (with uncommitted changes)' if res.get('uncommitted_changes') else ''}.", "",
-              f"Command: `{res['command']}`", ""]
+        lines.append(
+            f"- {r['protocol']} / {r['variant']}: "
+            + ", ".join(f"{k[3:].upper()} {f3(a[k])} -> {f3(b[k])}" for k in ("ar_vsd", "ar_mssd", "ar_mspd"))
+        )
+    lines += [
+        "",
+        "Timing: wall time per image of crop + render + DIS + PnP (image loading excluded), divided by "
+        "its instances; median over the images, after one untimed warm-up image, in the same process, "
+        "one thread for torch, OpenCV and Mesa's llvmpipe (LP_NUM_THREADS=1); CPU = the process's CPU time "
+        "over the same span (the machine was shared with other jobs, see the load average, so wall time "
+        "overstates the cost).",
+        "",
+        f"Hardware: {hw.get('cpu')}, {hw.get('cpu_count')} cores, torch {hw.get('torch')}, "
+        f"OpenCV {hw.get('opencv')}, GPU {hw.get('gpu')}, load average at the end {hw.get('load_average')}.",
+        "",
+        f"Commit: {res['commit']}{' (with uncommitted changes)' if res.get('uncommitted_changes') else ''}.",
+        "",
+        f"Command: `{res['command']}`",
+        "",
+    ]
     if res.get("note"):
         lines += [f"Note: {res['note']}", ""]
     return "\n".join(lines)
@@ -474,8 +571,7 @@ def params_from(args) -> Params:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
     if args.crop_size < 16:
         raise InputError("--crop-size", f"must be >= 16, got {args.crop_size}")
-    return Params(iters=args.iters, crop_size=args.crop_size, crop_scale=args.crop_scale,
-                  max_points=args.max_points)
+    return Params(iters=args.iters, crop_size=args.crop_size, crop_scale=args.crop_scale, max_points=args.max_points)
 
 
 def main(argv: list[str] | None = None) -> int:

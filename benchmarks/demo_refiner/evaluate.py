@@ -12,6 +12,7 @@ Also plots the training log (loss and the last-iteration point error on training
 The held-out split is made by `scflow synth --models <demo models> --out DATA --split test --images 60 --seed 2
 --objects-per-image 3-6` when missing (training used seed 1, the shipped demo split seed 0).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,8 +64,12 @@ def plot_training(metrics_csv: Path, out_png: Path) -> dict:
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
     k = max(1, len(rows) // 10)
-    return {"steps": step[-1] if step else 0, "final_loss_mean_last10pct": sum(loss[-k:]) / k,
-            "train_add_mm_last10pct": sum(add[-k:]) / k, "train_add0_mm_last10pct": sum(add0[-k:]) / k}
+    return {
+        "steps": step[-1] if step else 0,
+        "final_loss_mean_last10pct": sum(loss[-k:]) / k,
+        "train_add_mm_last10pct": sum(add[-k:]) / k,
+        "train_add0_mm_last10pct": sum(add0[-k:]) / k,
+    }
 
 
 def baseline_rows(path: Path, split: str, seed: int) -> dict[str, list[dict]]:
@@ -79,9 +84,16 @@ def baseline_rows(path: Path, split: str, seed: int) -> dict[str, list[dict]]:
     for r in doc.get("runs", []):
         if r.get("variant", "robust") != "robust":  # the default variant; results.md has the others
             continue
-        out.setdefault(r["protocol"], []).append({
-            "iters": r["params"]["iters"], "initial_add": r["initial"]["add_0.1d"], "refined_add": r["refined"]["add_0.1d"],
-            "initial_ar": r["initial"]["ar"], "refined_ar": r["refined"]["ar"], "ms_per_object": r["ms_per_object"]})
+        out.setdefault(r["protocol"], []).append(
+            {
+                "iters": r["params"]["iters"],
+                "initial_add": r["initial"]["add_0.1d"],
+                "refined_add": r["refined"]["add_0.1d"],
+                "initial_ar": r["initial"]["ar"],
+                "refined_ar": r["refined"]["ar"],
+                "ms_per_object": r["ms_per_object"],
+            }
+        )
     return out
 
 
@@ -98,8 +110,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/demo_refiner")
     ap.add_argument("--name", default="results")
     ap.add_argument("--protocols", default="detector,paper")
-    ap.add_argument("--baseline", default="benchmarks/baselines/results.json",
-                    help="the learning-free baseline's results.json to show beside (skipped when missing)")
+    ap.add_argument(
+        "--baseline",
+        default="benchmarks/baselines/results.json",
+        help="the learning-free baseline's results.json to show beside (skipped when missing)",
+    )
     args = ap.parse_args(argv)
 
     from scflow.demo import run_demo
@@ -112,15 +127,38 @@ def main(argv=None) -> int:
     for proto in args.protocols.split(","):
         for c in [int(x) for x in args.cycles.split(",")]:
             t0 = time.perf_counter()
-            r = run_demo(out_dir=out / f"_work_{proto}_c{c}", checkpoint=args.checkpoint, device="cpu",
-                         seed=args.noise_seed, protocol=proto, cycles=c, figures=False, progress=False,
-                         log=lambda m: None, dataset_dir=data, split_name=args.split)
-            runs.append({"protocol": proto, "cycles": c, "iters": r["iters"], "instances": r["instances"],
-                         "passed_through": r["passed_through"], "initial": r["initial"], "refined": r["refined"],
-                         "ms_per_object": r["ms_per_object"], "wall_s": time.perf_counter() - t0})
-            print(f"{proto}, cycles {c}: ADD(-S)-0.1d {r['initial']['add_0.1d']:.3f} -> "
-                  f"{r['refined']['add_0.1d']:.3f}, AR {r['initial']['ar']:.3f} -> {r['refined']['ar']:.3f}, "
-                  f"{r['ms_per_object']:.1f} ms/object", flush=True)
+            r = run_demo(
+                out_dir=out / f"_work_{proto}_c{c}",
+                checkpoint=args.checkpoint,
+                device="cpu",
+                seed=args.noise_seed,
+                protocol=proto,
+                cycles=c,
+                figures=False,
+                progress=False,
+                log=lambda m: None,
+                dataset_dir=data,
+                split_name=args.split,
+            )
+            runs.append(
+                {
+                    "protocol": proto,
+                    "cycles": c,
+                    "iters": r["iters"],
+                    "instances": r["instances"],
+                    "passed_through": r["passed_through"],
+                    "initial": r["initial"],
+                    "refined": r["refined"],
+                    "ms_per_object": r["ms_per_object"],
+                    "wall_s": time.perf_counter() - t0,
+                }
+            )
+            print(
+                f"{proto}, cycles {c}: ADD(-S)-0.1d {r['initial']['add_0.1d']:.3f} -> "
+                f"{r['refined']['add_0.1d']:.3f}, AR {r['initial']['ar']:.3f} -> {r['refined']['ar']:.3f}, "
+                f"{r['ms_per_object']:.1f} ms/object",
+                flush=True,
+            )
     ckpt = Path(args.checkpoint)
     metrics = Path(args.metrics) if args.metrics else (ckpt if ckpt.is_dir() else ckpt.parent) / "metrics.csv"
     train = plot_training(metrics, out / "training_curve.png") if metrics.is_file() else None
@@ -128,34 +166,54 @@ def main(argv=None) -> int:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:
         commit = ""
-    res = {"checkpoint": str(args.checkpoint), "data": str(data), "split": args.split,
-           "protocols": {p: list(PROTOCOLS[p]) for p in args.protocols.split(",")}, "noise_seed": args.noise_seed,
-           "runs": runs, "training": train, "hardware": hardware(), "commit": commit,
-           "command": " ".join([os.path.basename(sys.executable), *sys.argv])}
-    lines = [f"# Demo refiner accuracy on a held-out synthetic split ({args.split}, {runs[0]['instances']} instances)",
-             "", f"Checkpoint `{args.checkpoint}`; initial poses: the GT perturbed under each protocol "
-             f"(scflow/protocols.py: {', '.join(f'{p} {v}' for p, v in res['protocols'].items())}; Euler deg, "
-             f"x/y mm, z mm), seed {args.noise_seed}.",
-             f"Hardware: {res['hardware']['cpu']}, {res['hardware']['threads']} threads, torch "
-             f"{res['hardware']['torch']}, GPU: {res['hardware']['gpu']}. Commit {commit[:10]}.", "",
-             "| protocol | method | cycles | iterations | ADD(-S)-0.1d initial | refined | BOP AR initial | refined "
-             "| ms/object (CPU) |", "|---|---|---|---|---|---|---|---|---|"]
+    res = {
+        "checkpoint": str(args.checkpoint),
+        "data": str(data),
+        "split": args.split,
+        "protocols": {p: list(PROTOCOLS[p]) for p in args.protocols.split(",")},
+        "noise_seed": args.noise_seed,
+        "runs": runs,
+        "training": train,
+        "hardware": hardware(),
+        "commit": commit,
+        "command": " ".join([os.path.basename(sys.executable), *sys.argv]),
+    }
+    lines = [
+        f"# Demo refiner accuracy on a held-out synthetic split ({args.split}, {runs[0]['instances']} instances)",
+        "",
+        f"Checkpoint `{args.checkpoint}`; initial poses: the GT perturbed under each protocol "
+        f"(scflow/protocols.py: {', '.join(f'{p} {v}' for p, v in res['protocols'].items())}; Euler deg, "
+        f"x/y mm, z mm), seed {args.noise_seed}.",
+        f"Hardware: {res['hardware']['cpu']}, {res['hardware']['threads']} threads, torch "
+        f"{res['hardware']['torch']}, GPU: {res['hardware']['gpu']}. Commit {commit[:10]}.",
+        "",
+        "| protocol | method | cycles | iterations | ADD(-S)-0.1d initial | refined | BOP AR initial | refined "
+        "| ms/object (CPU) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     base = baseline_rows(Path(args.baseline), args.split, args.noise_seed)
     for proto in args.protocols.split(","):
         for r in [r for r in runs if r["protocol"] == proto]:
-            lines.append(f"| {proto} | scflow | {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | "
-                         f"{r['refined']['add_0.1d']:.3f} | {r['initial']['ar']:.3f} | {r['refined']['ar']:.3f} | "
-                         f"{r['ms_per_object']:.1f} |")
+            lines.append(
+                f"| {proto} | scflow | {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | "
+                f"{r['refined']['add_0.1d']:.3f} | {r['initial']['ar']:.3f} | {r['refined']['ar']:.3f} | "
+                f"{r['ms_per_object']:.1f} |"
+            )
         for b in base.get(proto, []):
-            lines.append(f"| {proto} | learning-free DIS + RANSAC-PnP | – | {b['iters']} | {b['initial_add']:.3f} | "
-                         f"{b['refined_add']:.3f} | {b['initial_ar']:.3f} | {b['refined_ar']:.3f} | "
-                         f"{b['ms_per_object']:.1f} |")
+            lines.append(
+                f"| {proto} | learning-free DIS + RANSAC-PnP | – | {b['iters']} | {b['initial_add']:.3f} | "
+                f"{b['refined_add']:.3f} | {b['initial_ar']:.3f} | {b['refined_ar']:.3f} | "
+                f"{b['ms_per_object']:.1f} |"
+            )
     res["baseline"] = base
     write_json_atomic(out / f"{args.name}.json", res)
     if train:
-        lines += ["", f"Training: {train['steps']} steps; last 10% of the log: loss {train['final_loss_mean_last10pct']:.2f}, "
-                  f"point error on training crops {train['train_add0_mm_last10pct']:.1f} mm initial -> "
-                  f"{train['train_add_mm_last10pct']:.1f} mm refined. Curve: `training_curve.png`."]
+        lines += [
+            "",
+            f"Training: {train['steps']} steps; last 10% of the log: loss {train['final_loss_mean_last10pct']:.2f}, "
+            f"point error on training crops {train['train_add0_mm_last10pct']:.1f} mm initial -> "
+            f"{train['train_add_mm_last10pct']:.1f} mm refined. Curve: `training_curve.png`.",
+        ]
     write_text_atomic(out / f"{args.name}.md", "\n".join(lines) + "\n")
     print(f"wrote {out / (args.name + '.json')} and .md")
     return 0

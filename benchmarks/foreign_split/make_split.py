@@ -20,6 +20,7 @@ Determinism: every image draws from np.random.default_rng([seed, image index]); 
 background crops and noise are identical on every machine, and the images byte-identical for the same
 software stack (the same Mesa/GPU driver rasterises the same way).
 """
+
 from __future__ import annotations
 
 import os
@@ -67,6 +68,7 @@ BACKGROUNDS = {
 
 
 # ------------------------------------------------------------------------------------------- pyrender
+
 
 def _patch_msaa():
     """pyrender's offscreen framebuffer is hard-wired to 4x MSAA, and its depth is resolved by a NEAREST
@@ -132,8 +134,13 @@ class PyRenderer:
                 for p in m.primitives:
                     tex = getattr(p.material, "baseColorTexture", None)
                     p.material = pyrender.MetallicRoughnessMaterial(
-                        baseColorFactor=[1.0, 1.0, 1.0, 1.0], baseColorTexture=tex, metallicFactor=0.0,
-                        roughnessFactor=0.7, alphaMode="OPAQUE", doubleSided=True)
+                        baseColorFactor=[1.0, 1.0, 1.0, 1.0],
+                        baseColorTexture=tex,
+                        metallicFactor=0.0,
+                        roughnessFactor=0.7,
+                        alphaMode="OPAQUE",
+                        doubleSided=True,
+                    )
                     if linear and p.color_0 is not None:
                         # pyrender multiplies vertex colours into the LINEAR result and then gamma-encodes
                         # (pow 1/2.2), while it decodes textures from sRGB: linearise vertex colours so
@@ -152,8 +159,9 @@ class PyRenderer:
         # principal-point convention; scflow/OpenCV/BOP sample it at (j, i): shift the principal point by
         # +0.5 px so that both sample the same rays (verified by alignment_check).
         s = 0.5 if half_pixel else 0.0
-        return self.pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + s + dx, K[1, 2] + s + dy,
-                                              znear=ZNEAR_M, zfar=ZFAR_M)
+        return self.pyrender.IntrinsicsCamera(
+            K[0, 0], K[1, 1], K[0, 2] + s + dx, K[1, 2] + s + dy, znear=ZNEAR_M, zfar=ZFAR_M
+        )
 
     @staticmethod
     def _pose_m(T: np.ndarray) -> np.ndarray:
@@ -161,8 +169,7 @@ class PyRenderer:
         Tm[:3, 3] *= 0.001
         return Tm
 
-    def object_canvas(self, obj_id: int, T: np.ndarray, K: np.ndarray, flat: bool = False,
-                      half_pixel: bool = True):
+    def object_canvas(self, obj_id: int, T: np.ndarray, K: np.ndarray, flat: bool = False, half_pixel: bool = True):
         """One object alone on the 3x canvas -> depth (3H,3W) float32 mm (0 = background) or, flat=True,
         (unlit rgb (3H,3W,3) float32 [0,1], depth)."""
         pr = self.pyrender
@@ -202,6 +209,7 @@ class PyRenderer:
 
 
 # ------------------------------------------------------------------------------------- alignment check
+
 
 def _mask_stats(ref: np.ndarray, m: np.ndarray) -> tuple[float, float, float]:
     """IoU and centroid offset (dx, dy) px of mask m relative to mask ref."""
@@ -245,11 +253,18 @@ def alignment_check(pr: PyRenderer, models_dir: Path, obj_ids, radii, K, backend
     win = (slice(H, 2 * H), slice(W, 2 * W))
     rows = []
     albedo = Light(direction=(0.0, 0.0, -1.0), ambient=1.0, diffuse=0.0)
-    neutral = Lighting(np.full(3, 0.3), np.array([0.0, 0.0, -1.0]), np.ones(3), 3.0, np.zeros(3), np.ones(3), 0.0,
-                       shadows=False)
+    neutral = Lighting(
+        np.full(3, 0.3), np.array([0.0, 0.0, -1.0]), np.ones(3), 3.0, np.zeros(3), np.ones(3), 0.0, shadows=False
+    )
     for o, T in check_poses(obj_ids, radii, K, W, H):
-        out = ref.render([o], torch.tensor(T[None], dtype=torch.float32), torch.tensor(K[None], dtype=torch.float32),
-                         (H, W), albedo, xyz=False)
+        out = ref.render(
+            [o],
+            torch.tensor(T[None], dtype=torch.float32),
+            torch.tensor(K[None], dtype=torch.float32),
+            (H, W),
+            albedo,
+            xyz=False,
+        )
         m_ref, d_ref, c_ref = out.mask[0].numpy(), out.depth[0].numpy(), out.rgb[0].numpy()
         c_pr, d_can = pr.object_canvas(o, T, K, flat=True)
         d_pr, c_pr = d_can[win], c_pr[win]
@@ -261,34 +276,59 @@ def alignment_check(pr: PyRenderer, models_dir: Path, obj_ids, radii, K, backend
         ciou, cdx, cdy = _mask_stats(m_ref, a_pr)
         d0 = pr.object_canvas(o, T, K, half_pixel=False)[win] > 0  # diagnostic: no half-pixel shift
         _, ndx, ndy = _mask_stats(m_ref, d0)
-        rows.append({"obj_id": int(o), "px": int(m_ref.sum()), "iou": iou, "dx": dx, "dy": dy,
-                     "depth_med_abs_mm": float(np.median(np.abs(d_ref[both] - d_pr[both]))),
-                     "albedo_mean_abs": float(np.abs(c_ref[inner] - c_pr[inner]).mean()),
-                     "colour_iou": ciou, "colour_dx": cdx, "colour_dy": cdy,
-                     "no_shift_dx": ndx, "no_shift_dy": ndy})
+        rows.append(
+            {
+                "obj_id": int(o),
+                "px": int(m_ref.sum()),
+                "iou": iou,
+                "dx": dx,
+                "dy": dy,
+                "depth_med_abs_mm": float(np.median(np.abs(d_ref[both] - d_pr[both]))),
+                "albedo_mean_abs": float(np.abs(c_ref[inner] - c_pr[inner]).mean()),
+                "colour_iou": ciou,
+                "colour_dx": cdx,
+                "colour_dy": cdy,
+                "no_shift_dx": ndx,
+                "no_shift_dy": ndy,
+            }
+        )
     worst = max(max(abs(r[k]) for k in ("dx", "dy", "colour_dx", "colour_dy")) for r in rows)
-    ok = (worst < MAX_OFFSET_PX and min(min(r["iou"], r["colour_iou"]) for r in rows) >= MIN_IOU
-          and max(r["albedo_mean_abs"] for r in rows) < MAX_ALBEDO_DIFF)
-    return {"backend": backend, "rows": rows, "max_abs_offset_px": worst,
-            "min_iou": min(r["iou"] for r in rows), "min_colour_iou": min(r["colour_iou"] for r in rows),
-            "max_depth_med_abs_mm": max(r["depth_med_abs_mm"] for r in rows),
-            "max_albedo_mean_abs": max(r["albedo_mean_abs"] for r in rows), "ok": bool(ok)}
+    ok = (
+        worst < MAX_OFFSET_PX
+        and min(min(r["iou"], r["colour_iou"]) for r in rows) >= MIN_IOU
+        and max(r["albedo_mean_abs"] for r in rows) < MAX_ALBEDO_DIFF
+    )
+    return {
+        "backend": backend,
+        "rows": rows,
+        "max_abs_offset_px": worst,
+        "min_iou": min(r["iou"] for r in rows),
+        "min_colour_iou": min(r["colour_iou"] for r in rows),
+        "max_depth_med_abs_mm": max(r["depth_med_abs_mm"] for r in rows),
+        "max_albedo_mean_abs": max(r["albedo_mean_abs"] for r in rows),
+        "ok": bool(ok),
+    }
 
 
 def print_check(chk: dict) -> None:
     print(f"alignment check: pyrender vs scflow '{chk['backend']}' renderer, one pose per object")
     print(" obj     px    IoU     dx     dy | colour IoU     dx     dy | depth mm | albedo | no +0.5 shift dx dy")
     for r in chk["rows"]:
-        print(f"  {r['obj_id']:2d} {r['px']:6d} {r['iou']:.4f} {r['dx']:+.3f} {r['dy']:+.3f} |     {r['colour_iou']:.4f} "
-              f"{r['colour_dx']:+.3f} {r['colour_dy']:+.3f} |   {r['depth_med_abs_mm']:.4f} | {r['albedo_mean_abs']:.4f} "
-              f"| {r['no_shift_dx']:+.3f} {r['no_shift_dy']:+.3f}")
-    print(f" max |offset| {chk['max_abs_offset_px']:.3f} px (limit {MAX_OFFSET_PX}), min IoU {chk['min_iou']:.4f} "
-          f"(colour {chk['min_colour_iou']:.4f}; limit {MIN_IOU}), max median |depth diff| "
-          f"{chk['max_depth_med_abs_mm']:.4f} mm, max albedo diff {chk['max_albedo_mean_abs']:.4f} "
-          f"(limit {MAX_ALBEDO_DIFF}) -> {'OK' if chk['ok'] else 'MISALIGNED'}")
+        print(
+            f"  {r['obj_id']:2d} {r['px']:6d} {r['iou']:.4f} {r['dx']:+.3f} {r['dy']:+.3f} |     {r['colour_iou']:.4f} "
+            f"{r['colour_dx']:+.3f} {r['colour_dy']:+.3f} |   {r['depth_med_abs_mm']:.4f} | {r['albedo_mean_abs']:.4f} "
+            f"| {r['no_shift_dx']:+.3f} {r['no_shift_dy']:+.3f}"
+        )
+    print(
+        f" max |offset| {chk['max_abs_offset_px']:.3f} px (limit {MAX_OFFSET_PX}), min IoU {chk['min_iou']:.4f} "
+        f"(colour {chk['min_colour_iou']:.4f}; limit {MIN_IOU}), max median |depth diff| "
+        f"{chk['max_depth_med_abs_mm']:.4f} mm, max albedo diff {chk['max_albedo_mean_abs']:.4f} "
+        f"(limit {MAX_ALBEDO_DIFF}) -> {'OK' if chk['ok'] else 'MISALIGNED'}"
+    )
 
 
 # --------------------------------------------------------------------------------------------- scenes
+
 
 def load_backgrounds() -> list[tuple[str, np.ndarray, bool]]:
     """[(name, (h,w,3) uint8 RGB, gray)] of the photographs in BACKGROUNDS (gray ones repeated to 3
@@ -315,7 +355,7 @@ def sample_background(rng: np.random.Generator, photos, width: int, height: int)
     s = rng.uniform(0.4, 1.0)
     ch, cw = max(8, int(ch * s)), max(8, int(cw * s))
     y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-    crop = img[y0:y0 + ch, x0:x0 + cw]
+    crop = img[y0 : y0 + ch, x0 : x0 + cw]
     crop = cv2.resize(crop, (width, height), interpolation=cv2.INTER_AREA if cw > width else cv2.INTER_CUBIC)
     if rng.random() < 0.5:
         crop = crop[:, ::-1]
@@ -382,8 +422,15 @@ def sample_lighting(rng: np.random.Generator, centre_m: np.ndarray) -> Lighting:
     off *= rng.uniform(0.3, 1.0) / np.linalg.norm(off)
     p = centre_m + off
     dist2 = float(np.sum(off * off))
-    return Lighting(ambient=ambient, dir_to_light=d, dir_color=_tint(rng, 0.2), dir_intensity=float(rng.uniform(1.0, 4.0)),
-                    point_pos_m=p, point_color=_tint(rng, 0.2), point_intensity=float(rng.uniform(0.5, 3.0) * dist2))
+    return Lighting(
+        ambient=ambient,
+        dir_to_light=d,
+        dir_color=_tint(rng, 0.2),
+        dir_intensity=float(rng.uniform(1.0, 4.0)),
+        point_pos_m=p,
+        point_color=_tint(rng, 0.2),
+        point_intensity=float(rng.uniform(0.5, 3.0) * dist2),
+    )
 
 
 def post_effects(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
@@ -423,7 +470,9 @@ def make_image(pr: PyRenderer, rng: np.random.Generator, obj_ids, radii, K, phot
     depths = canvas[win]
     masks = depths > 0
     _, scene_depth, visib = composite(depths, masks, dist_factor, VISIB_DELTA_MM)
-    info = [gt_info_entry(canvas[i] > 0, (-W, -H), masks[i], visib[i], scene_depth, (0, 0)) for i in range(len(objects))]
+    info = [
+        gt_info_entry(canvas[i] > 0, (-W, -H), masks[i], visib[i], scene_depth, (0, 0)) for i in range(len(objects))
+    ]
     rgba = pr.scene_rgba([o for o, _ in objects], [T for _, T in objects], K, light, materials)
     alpha = rgba[..., 3:4]
     img = bg * (1.0 - alpha) + rgba[..., :3] * alpha  # pyrender's colour is premultiplied-free: rgb of the object
@@ -432,6 +481,7 @@ def make_image(pr: PyRenderer, rng: np.random.Generator, obj_ids, radii, K, phot
 
 
 # ---------------------------------------------------------------------------------------------- output
+
 
 def prepare_out(out: Path, models_dir: Path, K: np.ndarray, width: int, height: int) -> None:
     """Refuse a non-empty folder this script did not write; otherwise (re)create models/ and camera.json
@@ -448,8 +498,18 @@ def prepare_out(out: Path, models_dir: Path, K: np.ndarray, width: int, height: 
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(marker, {"generator": "benchmarks/foreign_split/make_split.py", "complete": False})
     shutil.copytree(models_dir, out / "models")
-    write_json_atomic(out / "camera.json", {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": DEPTH_SCALE, "fx": K[0, 0],
-                                            "fy": K[1, 1], "height": height, "width": width})
+    write_json_atomic(
+        out / "camera.json",
+        {
+            "cx": K[0, 2],
+            "cy": K[1, 2],
+            "depth_scale": DEPTH_SCALE,
+            "fx": K[0, 0],
+            "fy": K[1, 1],
+            "height": height,
+            "width": width,
+        },
+    )
 
 
 def write_image(sdir: Path, im_id: int, im: ForeignImage) -> None:
@@ -489,8 +549,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/work/data/foreign", help="BOP dataset folder to write (default %(default)s)")
     ap.add_argument("--images", type=int, default=30, help="number of test images (default %(default)s, at most 1000)")
     ap.add_argument("--seed", type=int, default=7, help="seed (default %(default)s)")
-    ap.add_argument("--check-backend", default="gl", choices=("gl", "torch"),
-                    help="scflow renderer the alignment check compares with (default %(default)s)")
+    ap.add_argument(
+        "--check-backend",
+        default="gl",
+        choices=("gl", "torch"),
+        help="scflow renderer the alignment check compares with (default %(default)s)",
+    )
     ap.add_argument("--check-only", action="store_true", help="run the alignment check and stop")
     args = ap.parse_args(argv)
     if not 1 <= args.images <= 1000:
@@ -508,8 +572,10 @@ def main(argv=None) -> int:
     obj_ids = sorted(int(o) for o in infos)
     import trimesh
 
-    radii = {o: float(np.linalg.norm(trimesh.load(models_dir / f"obj_{o:06d}.ply", process=False).vertices, axis=1).max())
-             for o in obj_ids}
+    radii = {
+        o: float(np.linalg.norm(trimesh.load(models_dir / f"obj_{o:06d}.ply", process=False).vertices, axis=1).max())
+        for o in obj_ids
+    }
     W, H = WIDTH, HEIGHT
     K = default_K(W, H)  # fx = fy = 576, (cx, cy) = (319.5, 239.5): the demo split's camera
     pr = PyRenderer(models_dir, obj_ids, W, H)
@@ -552,31 +618,54 @@ def main(argv=None) -> int:
             if e["visib_fract"] >= 0.1:
                 per_obj[g["obj_id"]] = per_obj.get(g["obj_id"], 0) + 1
     summary = {
-        "images": args.images, "seed": args.seed, "instances": len(vf),
-        "targets": sum(per_obj.values()), "target_rows": int(n_targets),
+        "images": args.images,
+        "seed": args.seed,
+        "instances": len(vf),
+        "targets": sum(per_obj.values()),
+        "target_rows": int(n_targets),
         "instances_below_0.1_visib": int((vf < 0.1).sum()),
         "occluded_instances(visib<0.95)": int((vf < 0.95).sum()),
-        "visib_fract": {"mean": float(vf.mean()), "median": float(np.median(vf)), "min": float(vf.min()),
-                        "p10": float(np.percentile(vf, 10)), "max": float(vf.max())},
+        "visib_fract": {
+            "mean": float(vf.mean()),
+            "median": float(np.median(vf)),
+            "min": float(vf.min()),
+            "p10": float(np.percentile(vf, 10)),
+            "max": float(vf.max()),
+        },
         "targets_per_obj": {str(k): v for k, v in sorted(per_obj.items())},
         "backgrounds_used": dict(sorted(bg_used.items())),
-        "render_seconds": round(render_s, 2), "seconds": round(time.perf_counter() - t0, 2),
+        "render_seconds": round(render_s, 2),
+        "seconds": round(time.perf_counter() - t0, 2),
     }
-    config = {"version": VERSION, "generator": "benchmarks/foreign_split/make_split.py", "complete": True,
-              "seed": args.seed,
-              "images": args.images, "width": W, "height": H, "cam_K": K.reshape(9).tolist(),
-              "obj_ids": obj_ids, "objects_per_image": list(OBJECTS_PER_IMAGE), "z_range_mm": list(Z_RANGE_MM),
-              "visib_delta_mm": VISIB_DELTA_MM, "backgrounds": BACKGROUNDS, "gl": gl_info,
-              "software": software_versions(), "alignment_check": chk, "summary": summary}
+    config = {
+        "version": VERSION,
+        "generator": "benchmarks/foreign_split/make_split.py",
+        "complete": True,
+        "seed": args.seed,
+        "images": args.images,
+        "width": W,
+        "height": H,
+        "cam_K": K.reshape(9).tolist(),
+        "obj_ids": obj_ids,
+        "objects_per_image": list(OBJECTS_PER_IMAGE),
+        "z_range_mm": list(Z_RANGE_MM),
+        "visib_delta_mm": VISIB_DELTA_MM,
+        "backgrounds": BACKGROUNDS,
+        "gl": gl_info,
+        "software": software_versions(),
+        "alignment_check": chk,
+        "summary": summary,
+    }
     write_json_atomic(out / "test" / "foreign_config.json", config)
-    print(f"wrote {out}: {args.images} images, {summary['instances']} instances, {summary['targets']} targets "
-          f"(visib_fract >= 0.1), {summary['instances_below_0.1_visib']} instances below 0.1, "
-          f"{summary['occluded_instances(visib<0.95)']} occluded (visib < 0.95)")
+    print(
+        f"wrote {out}: {args.images} images, {summary['instances']} instances, {summary['targets']} targets "
+        f"(visib_fract >= 0.1), {summary['instances_below_0.1_visib']} instances below 0.1, "
+        f"{summary['occluded_instances(visib<0.95)']} occluded (visib < 0.95)"
+    )
     v = summary["visib_fract"]
     print(f"visib_fract mean {v['mean']:.3f} median {v['median']:.3f} p10 {v['p10']:.3f} min {v['min']:.3f}")
     print(f"targets per object {summary['targets_per_obj']}; backgrounds {summary['backgrounds_used']}")
-    print(f"{summary['seconds']:.1f} s in all ({render_s:.1f} s for the images, "
-          f"{render_s / args.images:.2f} s/image)")
+    print(f"{summary['seconds']:.1f} s in all ({render_s:.1f} s for the images, {render_s / args.images:.2f} s/image)")
     return 0
 
 

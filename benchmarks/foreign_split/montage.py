@@ -4,6 +4,7 @@ every GT instance's visible mask (mask_visib) drawn thin in green (instances und
 
     python benchmarks/foreign_split/montage.py --data /work/data/foreign --out benchmarks/foreign_split/examples.png
 """
+
 from __future__ import annotations
 
 import argparse

@@ -1,5 +1,6 @@
 """Helpers of run.py (imported as claims_helpers) with no stage bookkeeping: provenance, target selection and
 the paper's initial-pose noise."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -78,10 +79,19 @@ def gt_base(split, targets) -> list:
         gts = split.gt(t.scene_id, t.im_id)
         info = split.gt_info(t.scene_id, t.im_id)
         ids = [g for g, x in enumerate(gts) if x.obj_id == t.obj_id]
-        ids = sorted(ids, key=lambda g: float(info[g].get("visib_fract", 1.0)), reverse=True)[:t.inst_count]
+        ids = sorted(ids, key=lambda g: float(info[g].get("visib_fract", 1.0)), reverse=True)[: t.inst_count]
         for g in ids:
-            out.append(PoseEstimate(t.scene_id, t.im_id, t.obj_id, 1.0, np.asarray(gts[g].R, np.float64),
-                                    np.asarray(gts[g].t, np.float64).reshape(3), -1.0))
+            out.append(
+                PoseEstimate(
+                    t.scene_id,
+                    t.im_id,
+                    t.obj_id,
+                    1.0,
+                    np.asarray(gts[g].R, np.float64),
+                    np.asarray(gts[g].t, np.float64).reshape(3),
+                    -1.0,
+                )
+            )
     return out
 
 
@@ -94,6 +104,13 @@ def noisy(base: list, scale: float, seed: int) -> list:
         return []
     T = make_pose(torch.tensor(np.stack([e.R for e in base])), torch.tensor(np.stack([e.t for e in base])))
     g = torch.Generator().manual_seed(int(seed))
-    Tn = perturb_pose(T.double(), PAPER_NOISE["rot_deg"] * scale, PAPER_NOISE["xy_mm"] * scale,
-                      PAPER_NOISE["z_mm"] * scale, max_angle_deg=360.0, max_t=float("inf"), generator=g).numpy()
+    Tn = perturb_pose(
+        T.double(),
+        PAPER_NOISE["rot_deg"] * scale,
+        PAPER_NOISE["xy_mm"] * scale,
+        PAPER_NOISE["z_mm"] * scale,
+        max_angle_deg=360.0,
+        max_t=float("inf"),
+        generator=g,
+    ).numpy()
     return [dataclasses.replace(e, R=Tn[i, :3, :3].copy(), t=Tn[i, :3, 3].copy()) for i, e in enumerate(base)]

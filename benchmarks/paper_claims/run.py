@@ -11,6 +11,7 @@ DIR/results.json and DIR/report.md with plots (report.py rebuilds them from resu
 Every stage writes its outputs atomically and is skipped when they exist, so re-running resumes.
 See benchmarks/paper_claims/README.md.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,15 +40,21 @@ VARIANTS = {
     "shape_pnp": ("shape", "pnp", "shape lookup + RANSAC-PnP", 0.461, 0.676),
     "scflow": ("shape", "regressor", "SCFlow (shape lookup + pose regressor)", 0.504, 0.705),
 }
-CURVE_VARIANTS = ("pfa", "scflow")          # robustness, training curve (Figs. 7a, 8)
-PAPER = {"ablation": {k: {"add_0.05d": v[3], "add_0.1d": v[4]} for k, v in VARIANTS.items()},
-         "scflow_minus_pfa_min_points": 5.0, "robustness_drop_points": {"pfa": 11.9, "scflow": 6.2},
-         "training_fraction_to_match_pfa": 0.2, "steps": 100_000}
+CURVE_VARIANTS = ("pfa", "scflow")  # robustness, training curve (Figs. 7a, 8)
+PAPER = {
+    "ablation": {k: {"add_0.05d": v[3], "add_0.1d": v[4]} for k, v in VARIANTS.items()},
+    "scflow_minus_pfa_min_points": 5.0,
+    "robustness_drop_points": {"pfa": 11.9, "scflow": 6.2},
+    "training_fraction_to_match_pfa": 0.2,
+    "steps": 100_000,
+}
 
 
 # ------------------------------------------------------------------------------------------ set-up
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--dataset", required=True, help="BOP dataset root (models/, TRAIN_SPLIT/, TEST_SPLIT/)")
     p.add_argument("--train-split", default="train", help="training split folder (train, train_pbr, train_real)")
     p.add_argument("--test-split", default="test", help="held-out split folder (default test)")
@@ -57,11 +64,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of training and of the initial-pose noise")
     p.add_argument("--out", required=True, help="output folder (re-run with the same arguments to resume)")
     p.add_argument("--variants", default="all", help=f"'all' or a comma list of {','.join(VARIANTS)}")
-    p.add_argument("--init", default=None, metavar="CSV", help="BOP19 CSV of initial poses (e.g. PoseCNN) "
-                   "instead of generated noise; robustness levels add scaled noise to these poses")
-    p.add_argument("--eval-every", type=int, default=None, help="training-curve checkpoint every N steps (default steps/5)")
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="CSV",
+        help="BOP19 CSV of initial poses (e.g. PoseCNN) "
+        "instead of generated noise; robustness levels add scaled noise to these poses",
+    )
+    p.add_argument(
+        "--eval-every", type=int, default=None, help="training-curve checkpoint every N steps (default steps/5)"
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (training and refinement)")
-    p.add_argument("--max-test-targets", type=int, default=None, help="evaluate at most N target instances (seeded subset)")
+    p.add_argument(
+        "--max-test-targets", type=int, default=None, help="evaluate at most N target instances (seeded subset)"
+    )
     p.add_argument("--noise-scales", default="0.5,1,1.5,2", help="robustness levels as multiples of the paper's noise")
     p.add_argument("--iters", default="1,2,4,8,12", help="test iteration counts of the iterations study")
     p.add_argument("--free-iters", type=int, default=12, help="table iterations of free-lookup rows (PFA: 12)")
@@ -69,9 +85,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--visib-bins", default="0,0.2,0.4,0.6,0.8,1", help="visible-fraction bin edges (occlusion study)")
     p.add_argument("--crop-size", type=int, default=None, help="override the preset's crop size (all variants)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers for training")
-    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
-                   help="start every variant from these weights (same architecture; the pose head is kept "
-                        "only where both have one), as the authors start from RAFT FlyingThings weights")
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="CHECKPOINT",
+        help="start every variant from these weights (same architecture; the pose head is kept "
+        "only where both have one), as the authors start from RAFT FlyingThings weights",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     argv = list(sys.argv[1:] if argv is None else argv)
     a = p.parse_args(argv)
@@ -161,8 +181,12 @@ def make_inits(args, st: Stages, split) -> dict:
             write_results_csv(csv["x1"], noisy(base, 1.0, args.seed))
         csv["main"] = csv["x1"]
     read_results_csv(csv["main"])  # the CSVs are the interface: fail here if one does not round-trip
-    meta = {"targets": [dataclasses.astuple(t) for t in targets], "csv": csv, "n_instances": len(base),
-            "source": args.init or "generated: paper noise around GT"}
+    meta = {
+        "targets": [dataclasses.astuple(t) for t in targets],
+        "csv": csv,
+        "n_instances": len(base),
+        "source": args.init or "generated: paper noise around GT",
+    }
     st.finish(meta_path, "inits", meta, t0)
     meta["targets"] = targets
     return meta
@@ -178,14 +202,30 @@ def train_variant(args, st: Stages, name: str) -> dict:
     if done is not None:
         return done
     t0 = time.perf_counter()
-    opts = TrainOptions(data=[args.dataset], out=str(run_dir), config=args.config,
-                        model_overrides=variant_overrides(args, name), steps=args.steps,
-                        batch_size=args.batch_size, resume=True, seed=args.seed, checkpoint_every=args.eval_every,
-                        snapshots=True, workers=args.workers, split=args.train_split, device=args.device,
-                        progress=not args.no_progress, init_from=args.init_from)
+    opts = TrainOptions(
+        data=[args.dataset],
+        out=str(run_dir),
+        config=args.config,
+        model_overrides=variant_overrides(args, name),
+        steps=args.steps,
+        batch_size=args.batch_size,
+        resume=True,
+        seed=args.seed,
+        checkpoint_every=args.eval_every,
+        snapshots=True,
+        workers=args.workers,
+        split=args.train_split,
+        device=args.device,
+        progress=not args.no_progress,
+        init_from=args.init_from,
+    )
     res = train(opts)
-    return st.finish(marker, f"train/{name}", {"step": res.step, "last_loss": res.last_loss,
-                                               "checkpoint": str(res.checkpoint), "train_seconds": res.seconds}, t0)
+    return st.finish(
+        marker,
+        f"train/{name}",
+        {"step": res.step, "last_loss": res.last_loss, "checkpoint": str(res.checkpoint), "train_seconds": res.seconds},
+        t0,
+    )
 
 
 # ------------------------------------------------------------------------------------------ refine + eval
@@ -207,11 +247,26 @@ class Evaluator:
         from scflow.refine import Refiner, refine_estimates
 
         model, cfg, meta = load_model_for_inference(ckpt, self.device)
-        ref = Refiner(model, cfg, meta, self.split.dataset.models_dir, device=self.device, renderer=self.renderer,
-                      iters=iters, name=str(ckpt))
+        ref = Refiner(
+            model,
+            cfg,
+            meta,
+            self.split.dataset.models_dir,
+            device=self.device,
+            renderer=self.renderer,
+            iters=iters,
+            name=str(ckpt),
+        )
         ests = read_results_csv(csv)
-        out, summary = refine_estimates(ref, self.split, ests, progress=not self.args.no_progress,
-                                        warn=lambda m: None, where=csv, keep_iterations=True)
+        out, summary = refine_estimates(
+            ref,
+            self.split,
+            ests,
+            progress=not self.args.no_progress,
+            warn=lambda m: None,
+            where=csv,
+            keep_iterations=True,
+        )
         return ests, out, summary
 
     def at_iteration(self, ests, summary, k: int) -> list:
@@ -240,10 +295,14 @@ def occlusion_bins(rows, split, edges) -> list[dict]:
     out = []
     for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
         last = i == len(edges) - 2
-        sel = [r for r in rows if lo <= vis[(r.scene_id, r.im_id)][r.gt_id] < hi
-               or (last and vis[(r.scene_id, r.im_id)][r.gt_id] == hi)]
-        out.append({"lo": lo, "hi": hi, "n": len(sel),
-                    "add_0.1d": (sum(r.matched for r in sel) / len(sel)) if sel else None})
+        sel = [
+            r
+            for r in rows
+            if lo <= vis[(r.scene_id, r.im_id)][r.gt_id] < hi or (last and vis[(r.scene_id, r.im_id)][r.gt_id] == hi)
+        ]
+        out.append(
+            {"lo": lo, "hi": hi, "n": len(sel), "add_0.1d": (sum(r.matched for r in sel) / len(sel)) if sel else None}
+        )
     return out
 
 
@@ -263,16 +322,36 @@ def eval_main(args, st: Stages, ev: Evaluator, name: str, inits: dict, train: di
     iterations = {str(k): ev.add_only(ev.at_iteration(ests, summary, k)) for k in args.iters}
     final = ev.at_iteration(ests, summary, k_table)
     write_results_csv(st.path("evals", name, f"refined_it{k_table}.csv"), final)
-    res = evaluate_detailed(args.dataset, args.test_split, final, vsd="auto", targets=ev.targets,
-                            renderer=ev.vsd_renderer)
+    res = evaluate_detailed(
+        args.dataset, args.test_split, final, vsd="auto", targets=ev.targets, renderer=ev.vsd_renderer
+    )
     write_report_json(st.path("evals", name, "REPORT.json"), res.report)
     write_errors_csv(st.path("evals", name, "ERRORS.csv"), res.rows)
     o = res.report["overall"]
-    table = {k: o.get(k) for k in ("add_0.05d", "add_0.1d", "add_0.2d", "auc_add", "ar", "ar_vsd", "ar_mssd",
-                                   "ar_mspd", "acc_5deg_5cm", "re_median_deg", "te_median_mm", "n_targets")}
-    data = {"table_iters": k_table, "table": table, "iterations": iterations,
-            "occlusion": occlusion_bins(res.rows, ev.split, args.visib_bins),
-            "refine": {k: summary[k] for k in ("instances", "refined", "passed_through", "ms_per_object")}}
+    table = {
+        k: o.get(k)
+        for k in (
+            "add_0.05d",
+            "add_0.1d",
+            "add_0.2d",
+            "auc_add",
+            "ar",
+            "ar_vsd",
+            "ar_mssd",
+            "ar_mspd",
+            "acc_5deg_5cm",
+            "re_median_deg",
+            "te_median_mm",
+            "n_targets",
+        )
+    }
+    data = {
+        "table_iters": k_table,
+        "table": table,
+        "iterations": iterations,
+        "occlusion": occlusion_bins(res.rows, ev.split, args.visib_bins),
+        "refine": {k: summary[k] for k in ("instances", "refined", "passed_through", "ms_per_object")},
+    }
     return st.finish(path, f"eval/{name}/main", data, t0)
 
 
@@ -298,8 +377,10 @@ def eval_initial(st: Stages, ev: Evaluator, inits: dict) -> dict:
         return done
     t0 = time.perf_counter()
     levels = {lv[1:]: csv for lv, csv in inits["csv"].items() if lv != "main"}
-    data = {"main": ev.add_only(read_results_csv(inits["csv"]["main"])),
-            "levels": {lv: ev.add_only(read_results_csv(csv)) for lv, csv in levels.items()}}
+    data = {
+        "main": ev.add_only(read_results_csv(inits["csv"]["main"])),
+        "levels": {lv: ev.add_only(read_results_csv(csv)) for lv, csv in levels.items()},
+    }
     return st.finish(path, "eval/initial", data, t0)
 
 
@@ -310,9 +391,28 @@ def snapshot_steps(run_dir: Path, every: int, final: int) -> list[int]:
 
 # ------------------------------------------------------------------------------------------ main
 def settings(args) -> dict:
-    return {k: getattr(args, k) for k in ("dataset", "train_split", "test_split", "config", "steps", "batch_size",
-                                          "seed", "init", "eval_every", "max_test_targets", "noise_scales",
-                                          "iters", "free_iters", "shape_iters", "visib_bins", "crop_size", "init_from")}
+    return {
+        k: getattr(args, k)
+        for k in (
+            "dataset",
+            "train_split",
+            "test_split",
+            "config",
+            "steps",
+            "batch_size",
+            "seed",
+            "init",
+            "eval_every",
+            "max_test_targets",
+            "noise_scales",
+            "iters",
+            "free_iters",
+            "shape_iters",
+            "visib_bins",
+            "crop_size",
+            "init_from",
+        )
+    }
 
 
 def check_settings(st: Stages, args) -> None:
@@ -325,8 +425,11 @@ def check_settings(st: Stages, args) -> None:
         return
     diff = sorted(k for k in now if old.get(k) != now[k])
     if diff:
-        raise InputError(str(path), f"this folder was made with other settings ({', '.join(diff)}); "
-                                    "re-run with the same ones or choose a new --out")
+        raise InputError(
+            str(path),
+            f"this folder was made with other settings ({', '.join(diff)}); "
+            "re-run with the same ones or choose a new --out",
+        )
 
 
 def collect(args, st: Stages, wall: dict, complete: bool) -> dict:
@@ -351,7 +454,7 @@ def collect(args, st: Stages, wall: dict, complete: bool) -> dict:
             for p in sorted(st.path("evals", name).glob("noise_x*.json")):
                 d = json.loads(p.read_text())
                 wall[f"eval/{name}/{p.stem}"] = d.pop("seconds")
-                rob[p.stem[len("noise_x"):]] = d
+                rob[p.stem[len("noise_x") :]] = d
             if main is not None and not args.init and "1" not in rob and 1.0 in args.noise_scales:
                 rob["1"] = {k: main["table"][k] for k in ("add_0.05d", "add_0.1d", "add_0.2d", "auc_add", "n_targets")}
             for p in sorted(st.path("evals", name).glob("step_*.json")):
@@ -368,15 +471,28 @@ def collect(args, st: Stages, wall: dict, complete: bool) -> dict:
     if "seconds" in initial:
         wall["eval/initial"] = initial.pop("seconds")
     return {
-        "schema": SCHEMA, "status": "complete" if complete else "partial",
+        "schema": SCHEMA,
+        "status": "complete" if complete else "partial",
         "command": " ".join(shlex.quote(a) for a in ["python", "benchmarks/paper_claims/run.py", *args.argv]),
-        "git_commit": git_commit(), "hardware": hardware(), "torch": torch.__version__,
-        "settings": {**settings(args), "variants": args.variants, "device": args.device,
-                     "crop_size": args.crop_size or mcfg.crop_size, "train_iters": mcfg.iters,
-                     "batch_size": args.batch_size or tcfg.batch_size, "noise": PAPER_NOISE,
-                     "n_test_instances": inits.get("n_instances"), "init_source": inits.get("source")},
-        "paper": PAPER, "variants": variants, "initial": initial,
-        "timings": wall, "total_seconds": sum(wall.values()),
+        "git_commit": git_commit(),
+        "hardware": hardware(),
+        "torch": torch.__version__,
+        "settings": {
+            **settings(args),
+            "variants": args.variants,
+            "device": args.device,
+            "crop_size": args.crop_size or mcfg.crop_size,
+            "train_iters": mcfg.iters,
+            "batch_size": args.batch_size or tcfg.batch_size,
+            "noise": PAPER_NOISE,
+            "n_test_instances": inits.get("n_instances"),
+            "init_source": inits.get("source"),
+        },
+        "paper": PAPER,
+        "variants": variants,
+        "initial": initial,
+        "timings": wall,
+        "total_seconds": sum(wall.values()),
     }
 
 

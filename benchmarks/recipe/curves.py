@@ -9,6 +9,7 @@ best value up to it, and where the best was).
     python benchmarks/recipe/curves.py --run A_today=/work/runs/A_today --run B=/work/runs/B_authors_mix \
         --budget-min 60 --out benchmarks/recipe
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,14 @@ def at_budget(rows: list[dict], key: str, budget_s: float) -> dict:
         return {"value": float("nan"), "best": float("nan"), "cpu_min": float("nan"), "step": 0}
     last = upto[-1]
     best = max(upto, key=lambda r: r[key])
-    return {"value": last[key], "best": best[key], "best_step": int(best["step"]), "cpu_min": last["cpu_s"] / 60,
-            "step": int(last["step"]), "crops": int(last.get("crops", 0))}
+    return {
+        "value": last[key],
+        "best": best[key],
+        "best_step": int(best["step"]),
+        "cpu_min": last["cpu_s"] / 60,
+        "step": int(last["step"]),
+        "crops": int(last.get("crops", 0)),
+    }
 
 
 def plot(runs: dict[str, list[dict]], out_png: Path, budget_min: float) -> None:
@@ -63,9 +70,14 @@ def plot(runs: dict[str, list[dict]], out_png: Path, budget_min: float) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", action="append", required=True, metavar="NAME=DIR[+CPU_S]",
-                    help="a run folder with val.csv; +CPU_S shifts its CPU axis (a run that starts from another "
-                         "run's checkpoint: that run's CPU seconds up to it)")
+    ap.add_argument(
+        "--run",
+        action="append",
+        required=True,
+        metavar="NAME=DIR[+CPU_S]",
+        help="a run folder with val.csv; +CPU_S shifts its CPU axis (a run that starts from another "
+        "run's checkpoint: that run's CPU seconds up to it)",
+    )
     ap.add_argument("--budget-min", type=float, default=60.0)
     ap.add_argument("--out", default="benchmarks/recipe")
     args = ap.parse_args(argv)
@@ -91,21 +103,27 @@ def main(argv=None) -> int:
             for r in rows:
                 w.writerow({"run": name, **{k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()}})
     b = args.budget_min * 60
-    lines = [f"| run | CPU min (last validation <= {args.budget_min:g}) | step | crops | detector ADD(-S)-0.1d "
-             "| best so far (step) | paper ADD(-S)-0.1d | detector mean ADD(-S) mm | detector flow EPE px |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"| run | CPU min (last validation <= {args.budget_min:g}) | step | crops | detector ADD(-S)-0.1d "
+        "| best so far (step) | paper ADD(-S)-0.1d | detector mean ADD(-S) mm | detector flow EPE px |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, rows in runs.items():
         d = at_budget(rows, "detector_add01", b)
         p = at_budget(rows, "paper_add01", b)
         m = at_budget(rows, "detector_add_mm", b)
         e = at_budget(rows, "detector_epe_px", b)
-        lines.append(f"| {name} | {d['cpu_min']:.1f} | {d['step']} | {d.get('crops', 0)} | {d['value']:.3f} | "
-                     f"{d['best']:.3f} ({d.get('best_step', 0)}) | {p['value']:.3f} | {m['value']:.1f} | "
-                     f"{e['value']:.2f} |")
+        lines.append(
+            f"| {name} | {d['cpu_min']:.1f} | {d['step']} | {d.get('crops', 0)} | {d['value']:.3f} | "
+            f"{d['best']:.3f} ({d.get('best_step', 0)}) | {p['value']:.3f} | {m['value']:.1f} | "
+            f"{e['value']:.2f} |"
+        )
     if runs and next(iter(runs.values())):
         r0 = next(iter(runs.values()))[0]
-        lines.append(f"| initial poses | | | | {r0['detector_add01_0']:.3f} | | {r0['paper_add01_0']:.3f} | "
-                     f"{r0['detector_add_mm_0']:.1f} | {r0['detector_epe_px_0']:.2f} (zero flow) |")
+        lines.append(
+            f"| initial poses | | | | {r0['detector_add01_0']:.3f} | | {r0['paper_add01_0']:.3f} | "
+            f"{r0['detector_add_mm_0']:.1f} | {r0['detector_epe_px_0']:.2f} (zero flow) |"
+        )
     write_text_atomic(out / "curves.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -7,6 +7,7 @@ in-loop set), one refinement cycle, as `scflow train --val-data` does.
     python benchmarks/recipe/heldout_eval.py --ckpt A=/work/runs/A_today/last --ckpt shipped=demo \
         --data /work/data/demo_synth --split val --n 1024 --out benchmarks/recipe/heldout.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,7 +36,9 @@ def main(argv=None) -> int:
     for item in args.ckpt:
         name, _, path = item.partition("=")
         net, mcfg, meta = ckpt.load_model_for_inference(path, "cpu")
-        tc = TrainConfig(**{k: v for k, v in (meta.train_config or {}).items() if k in TrainConfig.__dataclass_fields__})
+        tc = TrainConfig(
+            **{k: v for k, v in (meta.train_config or {}).items() if k in TrainConfig.__dataclass_fields__}
+        )
         objects, meshes = build_objects(dss, None, n_points=tc.n_points)
         key = (mcfg.crop_size, tc.n_points)
         if key not in held:
@@ -43,8 +46,9 @@ def main(argv=None) -> int:
         res = held[key].evaluate(net, renderer_for(objects, meshes, "gl"), objects, mcfg, torch.device("cpu"))
         rows[name] = {"checkpoint": path, "step": int(meta.step), **res}
         print(name, {k: round(v, 4) for k, v in res.items()}, flush=True)
-    write_json_atomic(args.out, {"data": args.data, "split": args.split, "n": args.n, "rows": rows,
-                                 "hardware": describe()})
+    write_json_atomic(
+        args.out, {"data": args.data, "split": args.split, "n": args.n, "rows": rows, "hardware": describe()}
+    )
     return 0
 
 

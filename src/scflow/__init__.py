@@ -6,4 +6,5 @@ Conventions, stated once for the whole package:
   continuous image point (u, v), i.e. integer coordinates are pixel centres;
 - BOP rotations are row-major 3x3, translations in mm.
 """
+
 __version__ = "0.1.0"

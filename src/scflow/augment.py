@@ -4,6 +4,7 @@ Each function takes the `numpy.random.Generator` it draws from, so a sample's au
 function of its seed (exact resume). Images are float32 numpy arrays (S,S,3) RGB in [0,1]: the crops are
 small, and OpenCV's colour conversion and blur are much faster than the torch equivalents on CPU.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,13 +24,19 @@ class AugmentParams:
     hsv_jitter: tuple = (0.02, 0.3, 0.3)
     noise_std: float = 0.02
     p_blur: float = 0.2
-    p_shading: float = 0.0        # chance of other lighting: a smooth gain field and a gamma (shade_lighting)
-    shading_std: float = 0.25     # std of the log gain at the field's 3x3 control points, and of log gamma
+    p_shading: float = 0.0  # chance of other lighting: a smooth gain field and a gamma (shade_lighting)
+    shading_std: float = 0.25  # std of the log gain at the field's 3x3 control points, and of log gamma
 
     @classmethod
     def from_train_config(cls, tc) -> "AugmentParams":
-        return cls(tc.p_background, tuple(tc.hsv_jitter), tc.noise_std, tc.p_blur,
-                   getattr(tc, "p_shading", 0.0), getattr(tc, "shading_std", 0.25))
+        return cls(
+            tc.p_background,
+            tuple(tc.hsv_jitter),
+            tc.noise_std,
+            tc.p_blur,
+            getattr(tc, "p_shading", 0.0),
+            getattr(tc, "shading_std", 0.25),
+        )
 
 
 def hsv_jitter(img: np.ndarray, dh: float, ds: float, dv: float) -> np.ndarray:
@@ -53,8 +60,9 @@ def shade_lighting(img: np.ndarray, log_gains: np.ndarray, gamma: float) -> np.n
     falloff), then raised to `gamma` (another tone curve). Renders of the same object by another renderer
     differ from scflow's mostly in such low-frequency shading (benchmarks/foreign_split)."""
     H, W = img.shape[:2]
-    field = cv2.resize(np.exp(np.asarray(log_gains, dtype=np.float32)).reshape(3, 3), (W, H),
-                       interpolation=cv2.INTER_CUBIC)
+    field = cv2.resize(
+        np.exp(np.asarray(log_gains, dtype=np.float32)).reshape(3, 3), (W, H), interpolation=cv2.INTER_CUBIC
+    )
     out = np.clip(img * np.clip(field, 0.2, 5.0)[..., None], 0.0, 1.0)
     return np.power(out, np.float32(gamma)).astype(np.float32)
 
@@ -64,8 +72,12 @@ def swap_background(img: np.ndarray, foreground: np.ndarray, background: np.ndar
     return np.where(foreground[..., None], img, background).astype(np.float32)
 
 
-def augment_crop(img: np.ndarray, rng: np.random.Generator, params: AugmentParams,
-                 foreground: np.ndarray | Callable[[], np.ndarray] | None = None) -> np.ndarray:
+def augment_crop(
+    img: np.ndarray,
+    rng: np.random.Generator,
+    params: AugmentParams,
+    foreground: np.ndarray | Callable[[], np.ndarray] | None = None,
+) -> np.ndarray:
     """The training augmentation of one real crop (H,W,3) float32 [0,1] -> (H,W,3) float32 [0,1].
 
     foreground (H,W) bool, or a callable returning it (called only when the swap happens): pixels of any

@@ -3,6 +3,7 @@
 Every function draws only from the `numpy.random.Generator` it is given, so an image's background is fixed
 by its seed. Textures are built at low resolution and resized: cheap at 640x480 and smooth like real clutter.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

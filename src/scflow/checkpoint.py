@@ -11,6 +11,7 @@ tensor file, the optimiser/scheduler structure (scalars).
   `optimizer_file`. The JSON is renamed into place last and older step files are removed after it, so a
   kill at any moment leaves a loadable checkpoint; the SHA-256 catches a truncated or corrupted copy.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -56,10 +57,13 @@ class CheckpointMeta:
         return getattr(self, key, default)
 
     def to_json(self) -> dict:
-        return {"object_ids": [int(i) for i in self.object_ids],
-                "diameters": [float(d) for d in self.diameters],
-                "symmetric": [bool(s) for s in self.symmetric], "step": int(self.step),
-                "novel_objects": bool(self.novel_objects)}
+        return {
+            "object_ids": [int(i) for i in self.object_ids],
+            "diameters": [float(d) for d in self.diameters],
+            "symmetric": [bool(s) for s in self.symmetric],
+            "step": int(self.step),
+            "novel_objects": bool(self.novel_objects),
+        }
 
 
 def checkpoint_stem(path: str | os.PathLike) -> Path:
@@ -114,9 +118,15 @@ def _rng_tensors() -> dict[str, torch.Tensor]:
 
 
 # ------------------------------------------------------------------------------------------ saving
-def save_checkpoint(path_stem: str | os.PathLike, model: torch.nn.Module, model_cfg: Any,
-                    meta: CheckpointMeta | dict, optimizer: torch.optim.Optimizer | None = None,
-                    scheduler: Any = None, extra: dict | None = None) -> Path:
+def save_checkpoint(
+    path_stem: str | os.PathLike,
+    model: torch.nn.Module,
+    model_cfg: Any,
+    meta: CheckpointMeta | dict,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    extra: dict | None = None,
+) -> Path:
     """Write `<stem>.safetensors` (+ `<stem>.optim.safetensors`) and `<stem>.json`; returns the JSON path.
 
     meta: CheckpointMeta or a dict with object_ids, diameters, symmetric, step, train_config[, novel_objects].
@@ -135,9 +145,15 @@ def save_checkpoint(path_stem: str | os.PathLike, model: torch.nn.Module, model_
     train = dataclasses.asdict(train) if dataclasses.is_dataclass(train) else dict(train or {})
     net = getattr(model, "module", model)  # unwrap DDP
     weights = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    doc: dict[str, Any] = {"format": FORMAT, "version": FORMAT_VERSION, "arch": ARCH,
-                           "model_config": config_to_dict(model_cfg)["model"], "train_config": train,
-                           **meta.to_json(), "extra": extra or {}}
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "arch": ARCH,
+        "model_config": config_to_dict(model_cfg)["model"],
+        "train_config": train,
+        **meta.to_json(),
+        "extra": extra or {},
+    }
     # A training checkpoint is rewritten in place every few minutes. Its tensors go to step-named files and
     # the JSON, renamed last, names them: a kill at any moment leaves the previous JSON and the files it
     # names intact. Inference checkpoints (no optimiser) keep the plain <stem>.safetensors name.
@@ -162,7 +178,7 @@ def save_checkpoint(path_stem: str | os.PathLike, model: torch.nn.Module, model_
     if optimizer is not None:  # files of earlier saves of this stem are no longer referenced
         keep = {w_path.name, o_path.name}
         for old in stem.parent.glob(f"{stem.name}-*.safetensors"):
-            if old.name not in keep and old.name[len(stem.name) + 1:].split(".")[0].isdigit():
+            if old.name not in keep and old.name[len(stem.name) + 1 :].split(".")[0].isdigit():
                 old.unlink(missing_ok=True)
     return json_path
 
@@ -171,10 +187,18 @@ def _tensor_file(stem: Path, doc: dict, key: str, default: str) -> Path:
     """The tensor file a checkpoint JSON names, confined to the JSON's folder (a JSON from an untrusted
     folder cannot point the loader anywhere else)."""
     name = doc.get(key, default)
-    if not isinstance(name, str) or not name or "/" in name or "\\" in name or name in (".", "..") \
-            or not name.endswith(".safetensors"):
-        raise CheckpointError(str(stem) + ".json", f"field {key!r} must be a .safetensors file name in the "
-                                                   f"checkpoint's folder, got {name!r}")
+    if (
+        not isinstance(name, str)
+        or not name
+        or "/" in name
+        or "\\" in name
+        or name in (".", "..")
+        or not name.endswith(".safetensors")
+    ):
+        raise CheckpointError(
+            str(stem) + ".json",
+            f"field {key!r} must be a .safetensors file name in the checkpoint's folder, got {name!r}",
+        )
     return stem.with_name(name)
 
 
@@ -186,7 +210,7 @@ def save_tensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, meta
 
     raw = save(tensors, metadata={str(k): str(v) for k, v in (metadata or {}).items()} or None)
     n = int.from_bytes(raw[:8], "little")
-    header = json.loads(raw[8:8 + n])
+    header = json.loads(raw[8 : 8 + n])
     meta = header.pop("__metadata__", None)
     ordered = {"__metadata__": dict(sorted(meta.items()))} if meta else {}
     ordered.update(header)
@@ -195,7 +219,7 @@ def save_tensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, meta
     with open(path, "wb") as f:
         f.write(len(text).to_bytes(8, "little"))
         f.write(text)
-        f.write(memoryview(raw)[8 + n:])
+        f.write(memoryview(raw)[8 + n :])
 
 
 def _jsonable(obj: Any) -> Any:
@@ -239,8 +263,11 @@ def _load_tensors(path: Path, expected_sha: str | None) -> dict[str, torch.Tenso
     if expected_sha is not None:
         got = sha256_file(path)
         if got != expected_sha:
-            raise CheckpointError(path, f"SHA-256 mismatch (file {got[:12]}..., JSON says "
-                                        f"{str(expected_sha)[:12]}...): truncated, corrupted or from another save")
+            raise CheckpointError(
+                path,
+                f"SHA-256 mismatch (file {got[:12]}..., JSON says "
+                f"{str(expected_sha)[:12]}...): truncated, corrupted or from another save",
+            )
     try:
         return load_file(str(path))
     except Exception as err:  # safetensors raises its own error types for bad headers / short files
@@ -264,8 +291,11 @@ def load_state_strict(model: torch.nn.Module, weights: dict[str, torch.Tensor], 
     own = model.state_dict()
     missing = [k for k in own if k not in weights]
     unexpected = [k for k in weights if k not in own]
-    shapes = [f"{k} {tuple(weights[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
-              if k in weights and tuple(weights[k].shape) != tuple(v.shape)]
+    shapes = [
+        f"{k} {tuple(weights[k].shape)} vs {tuple(v.shape)}"
+        for k, v in own.items()
+        if k in weights and tuple(weights[k].shape) != tuple(v.shape)
+    ]
     if missing or unexpected or shapes:
         parts = []
         if missing:
@@ -279,16 +309,21 @@ def load_state_strict(model: torch.nn.Module, weights: dict[str, torch.Tensor], 
 
 
 def _meta_from_doc(doc: dict, stem: Path) -> CheckpointMeta:
-    return CheckpointMeta(object_ids=[int(i) for i in doc["object_ids"]],
-                          diameters=[float(d) for d in doc["diameters"]],
-                          symmetric=[bool(s) for s in doc["symmetric"]], step=int(doc.get("step", 0)),
-                          train_config=doc.get("train_config") or {}, model_config=doc["model_config"],
-                          sha256=doc["sha256"], path=str(stem), extra=doc.get("extra") or {},
-                          novel_objects=bool(doc.get("novel_objects", False)))
+    return CheckpointMeta(
+        object_ids=[int(i) for i in doc["object_ids"]],
+        diameters=[float(d) for d in doc["diameters"]],
+        symmetric=[bool(s) for s in doc["symmetric"]],
+        step=int(doc.get("step", 0)),
+        train_config=doc.get("train_config") or {},
+        model_config=doc["model_config"],
+        sha256=doc["sha256"],
+        path=str(stem),
+        extra=doc.get("extra") or {},
+        novel_objects=bool(doc.get("novel_objects", False)),
+    )
 
 
-def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
-                    expected_config: Any = None):
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu", expected_config: Any = None):
     """Load `<stem>.json` + `<stem>.safetensors` -> (model on device, model_cfg, CheckpointMeta).
 
     The weights' SHA-256 must equal the one in the JSON. When expected_config is given (resume), the
@@ -301,8 +336,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     if expected_config is not None:
         want = json.loads(json.dumps(config_to_dict(expected_config)["model"]))
         if want != doc["model_config"]:
-            diff = sorted(k for k in set(want) | set(doc["model_config"])
-                          if want.get(k) != doc["model_config"].get(k))
+            diff = sorted(k for k in set(want) | set(doc["model_config"]) if want.get(k) != doc["model_config"].get(k))
             raise CheckpointError(jpath, f"model config differs from the requested one in {', '.join(diff)}")
     model, cfg = _build_model(doc, jpath)
     w_path = _tensor_file(stem, doc, "weights_file", stem.name + ".safetensors")
@@ -311,8 +345,9 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     return model.to(device), cfg, _meta_from_doc(doc, stem)
 
 
-def load_training_state(path: str | os.PathLike, optimizer: torch.optim.Optimizer | None,
-                        scheduler: Any = None, restore_rng: bool = True) -> dict:
+def load_training_state(
+    path: str | os.PathLike, optimizer: torch.optim.Optimizer | None, scheduler: Any = None, restore_rng: bool = True
+) -> dict:
     """Restore optimiser, scheduler and RNG state from a training checkpoint; returns the JSON document."""
     stem, doc = read_checkpoint_json(path)
     if optimizer is not None:
@@ -374,10 +409,16 @@ def load_model_for_inference(path_or_name: str | os.PathLike, device: str | torc
         if named is None:
             if str(path_or_name) in SHIPPED:
                 where = (_assets_root() or Path("scflow/assets")) / SHIPPED[str(path_or_name)]
-                raise CheckpointError(path_or_name, f"the {path_or_name} checkpoint is not installed (expected "
-                                                    f"{where}.json and .safetensors); pass --checkpoint PATH")
-            raise CheckpointError(path_or_name, "no such checkpoint (expected <stem>.json + <stem>.safetensors, "
-                                                "a run directory with last.json, or a shipped name)")
+                raise CheckpointError(
+                    path_or_name,
+                    f"the {path_or_name} checkpoint is not installed (expected "
+                    f"{where}.json and .safetensors); pass --checkpoint PATH",
+                )
+            raise CheckpointError(
+                path_or_name,
+                "no such checkpoint (expected <stem>.json + <stem>.safetensors, "
+                "a run directory with last.json, or a shipped name)",
+            )
         stem = checkpoint_stem(named)
     model, cfg, meta = load_checkpoint(stem, device)
     model.eval()
@@ -390,6 +431,7 @@ def export_checkpoint(src: str | os.PathLike, dst_stem: str | os.PathLike, extra
     """Copy a (training) checkpoint as an inference checkpoint `<dst_stem>.safetensors` + `.json`: the
     weights, config and objects only, no optimiser state. Returns the JSON path."""
     model, cfg, meta = load_checkpoint(src, "cpu")
-    keep = {k: getattr(meta, k) for k in ("object_ids", "diameters", "symmetric", "step", "train_config",
-                                          "novel_objects")}
+    keep = {
+        k: getattr(meta, k) for k in ("object_ids", "diameters", "symmetric", "step", "train_config", "novel_objects")
+    }
     return save_checkpoint(dst_stem, model, cfg, keep, extra={**meta.extra, **(extra or {})})

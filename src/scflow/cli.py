@@ -3,6 +3,7 @@
 Every command module defines HELP (one line), add_arguments(parser) and run(args) -> int. Heavy imports
 happen inside run(), so `scflow --help` is fast. Any ScflowError becomes one line on stderr and exit code 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from scflow.errors import ScflowError
     from scflow.runtime import Terminated, sigterm_raises  # imports torch: after --help has been answered
+
     # A command sets torch's thread count (--threads); an in-process caller (tests, notebooks) gets its own back.
     torch = sys.modules.get("torch")
     threads = torch.get_num_threads() if torch is not None else None
@@ -55,8 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as err:
         term = isinstance(err, Terminated)
         note = getattr(err, "scflow_note", None)
-        print(f"scflow {args.command}: {'terminated' if term else 'interrupted'}" + (f"; {note}" if note else ""),
-              file=sys.stderr)
+        print(
+            f"scflow {args.command}: {'terminated' if term else 'interrupted'}" + (f"; {note}" if note else ""),
+            file=sys.stderr,
+        )
         return 143 if term else 130
     finally:
         if threads is not None:

@@ -5,6 +5,7 @@ centres at integers. The square box [x0, x1] x [y0, y1] (continuous image coordi
 maps onto the crop's full extent [-0.5, S - 0.5]: u_crop = (u - x0) * S / side - 0.5. The pose is unchanged
 by cropping; only the intrinsics change: K_crop = M @ K.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -46,8 +47,9 @@ def square_box(center: Tensor, side: Tensor) -> Tensor:
     return torch.cat([center - h, center + h], -1)
 
 
-def crop_transform(points: Tensor, T: Tensor, K: Tensor, out_size: int,
-                   scale: float | Tensor = 1.1, min_side: float = 2.0) -> CropTransform:
+def crop_transform(
+    points: Tensor, T: Tensor, K: Tensor, out_size: int, scale: float | Tensor = 1.1, min_side: float = 2.0
+) -> CropTransform:
     """points (B,N,3) model mm, T (B,4,4), K (B,3,3) -> CropTransform for an out_size x out_size crop.
 
     The tight box of the projected points, made square around its centre, side * scale (float or (B,)),

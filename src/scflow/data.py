@@ -10,6 +10,7 @@ renders the whole batch with one renderer call (`render_references`). One call p
 times faster than one per sample, and the workers never touch GL, so forking them is always safe (the
 renderer creates its context lazily in the main process, after the workers were started).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -75,8 +76,12 @@ def is_synthetic(root: str | Path, split_name: str) -> bool:
     return (Path(root) / split_name / "synth_config.json").is_file()
 
 
-def open_sources(roots: Sequence[str | Path], split_name: str = "train",
-                 synthetic: bool | None = None, pixel_convention: str | None = None) -> tuple[list, list[Source]]:
+def open_sources(
+    roots: Sequence[str | Path],
+    split_name: str = "train",
+    synthetic: bool | None = None,
+    pixel_convention: str | None = None,
+) -> tuple[list, list[Source]]:
     """BOP dataset roots -> (BopDataset list, Source list); the split must exist in every root.
 
     pixel_convention: "opencv" or "corner" for every root, None: each root's own setting (its scflow.json,
@@ -112,8 +117,9 @@ def build_index(sources: Sequence[Source], obj_ids: Sequence[int], min_visib: fl
     return InstanceIndex(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
 
 
-def build_objects(datasets: Sequence, obj_ids: Sequence[int] | None = None,
-                  n_points: int = 1000) -> tuple[ObjectSet, dict]:
+def build_objects(
+    datasets: Sequence, obj_ids: Sequence[int] | None = None, n_points: int = 1000
+) -> tuple[ObjectSet, dict]:
     """Union of the datasets' objects (or obj_ids) -> (ObjectSet sorted by id, {obj_id: Mesh}).
 
     The same obj_id in two datasets must be the same object (equal diameters within 1%).
@@ -127,8 +133,11 @@ def build_objects(datasets: Sequence, obj_ids: Sequence[int] | None = None,
             info = ds.models_info[oid]
             if oid in diam:
                 if abs(diam[oid] - float(info.diameter)) > 0.01 * diam[oid]:
-                    raise InputError(f"{ds.models_dir} obj_id {oid}", f"diameter {info.diameter:.1f} mm differs "
-                                     f"from {diam[oid]:.1f} mm in another --data dataset (ids must name one object)")
+                    raise InputError(
+                        f"{ds.models_dir} obj_id {oid}",
+                        f"diameter {info.diameter:.1f} mm differs "
+                        f"from {diam[oid]:.1f} mm in another --data dataset (ids must name one object)",
+                    )
                 continue
             diam[oid], sym[oid] = float(info.diameter), bool(is_symmetric(info))
         missing = [i for i in ids if i not in meshes]
@@ -158,8 +167,17 @@ class CropDataset(torch.utils.data.Dataset):
     T_gt (4,4), obj_index long (into ObjectSet), obj_id long, points (N,3), diameter, symmetric, k.
     """
 
-    def __init__(self, sources: Sequence[Source], index: InstanceIndex, objects: ObjectSet, crop_size: int,
-                 train_cfg, seed: int, augment: bool = True, cache_mb: float = 0.0):
+    def __init__(
+        self,
+        sources: Sequence[Source],
+        index: InstanceIndex,
+        objects: ObjectSet,
+        crop_size: int,
+        train_cfg,
+        seed: int,
+        augment: bool = True,
+        cache_mb: float = 0.0,
+    ):
         self.sources, self.index, self.objects = list(sources), index, objects
         self.S, self.tc, self.seed, self.augment = int(crop_size), train_cfg, int(seed), augment
         self.aug = AugmentParams.from_train_config(train_cfg)
@@ -182,15 +200,18 @@ class CropDataset(torch.utils.data.Dataset):
         K, _ = sp.camera(scene, im)
         gt = sp.gt(scene, im)[gid]
         K = torch.as_tensor(np.asarray(K, dtype=np.float64))[None]
-        T_gt = make_pose(torch.as_tensor(np.asarray(gt.R, np.float64))[None],
-                         torch.as_tensor(np.asarray(gt.t, np.float64)).reshape(1, 3))
+        T_gt = make_pose(
+            torch.as_tensor(np.asarray(gt.R, np.float64))[None],
+            torch.as_tensor(np.asarray(gt.t, np.float64)).reshape(1, 3),
+        )
         pts = self.points[oi].double()[None]
         diam = torch.tensor([self.objects.diameters[oi]], dtype=torch.float64)
         noise = (tc.rot_std_deg, tc.xy_std, tc.z_std)
         if tc.p_detector_noise > 0 and rng.random() < tc.p_detector_noise:  # no draw at 0: old runs replay
             noise = tuple(tc.detector_noise)
-        T0 = perturb_pose(T_gt, *noise, tc.max_angle, tc.max_t, generator=g,
-                          points=pts, diameter=diam, max_add=tc.max_add)
+        T0 = perturb_pose(
+            T_gt, *noise, tc.max_angle, tc.max_t, generator=g, points=pts, diameter=diam, max_add=tc.max_add
+        )
         scale = float(rng.uniform(*tc.crop_scale)) if self.augment else float(tc.test_scale)
         ct = crop_transform(pts, T0, K, self.S, scale)
         M = ct.M[0].numpy()
@@ -202,12 +223,19 @@ class CropDataset(torch.utils.data.Dataset):
             if src.synthetic and self.aug.p_background > 0:
                 fg = _LazyForeground(self.images, key, M, self.S)
             real = augment_crop(real, rng, self.aug, foreground=fg)
-        return {"real": torch.from_numpy(np.ascontiguousarray(real)).permute(2, 0, 1).contiguous(),
-                "visib": torch.from_numpy(visib), "K": ct.K_crop[0].float(), "T0": T0[0].float(), "T_gt": T_gt[0].float(),
-                "obj_index": torch.tensor(oi, dtype=torch.long),
-                "obj_id": torch.tensor(self.objects.obj_ids[oi], dtype=torch.long),
-                "points": self.points[oi], "diameter": torch.tensor(self.objects.diameters[oi], dtype=torch.float32),
-                "symmetric": torch.tensor(self.objects.symmetric[oi]), "k": torch.tensor(int(k), dtype=torch.long)}
+        return {
+            "real": torch.from_numpy(np.ascontiguousarray(real)).permute(2, 0, 1).contiguous(),
+            "visib": torch.from_numpy(visib),
+            "K": ct.K_crop[0].float(),
+            "T0": T0[0].float(),
+            "T_gt": T_gt[0].float(),
+            "obj_index": torch.tensor(oi, dtype=torch.long),
+            "obj_id": torch.tensor(self.objects.obj_ids[oi], dtype=torch.long),
+            "points": self.points[oi],
+            "diameter": torch.tensor(self.objects.diameters[oi], dtype=torch.float32),
+            "symmetric": torch.tensor(self.objects.symmetric[oi]),
+            "k": torch.tensor(int(k), dtype=torch.long),
+        }
 
 
 class ImageCache:
@@ -294,18 +322,31 @@ def warp_crop(image: np.ndarray, M: np.ndarray, size: int, nearest: bool = False
 
     A = np.asarray(M, dtype=np.float64)[:2]
     if nearest:
-        out = cv2.warpAffine(np.asarray(image, dtype=np.uint8), A, (size, size), flags=cv2.INTER_NEAREST,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out = cv2.warpAffine(
+            np.asarray(image, dtype=np.uint8),
+            A,
+            (size, size),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
         return out > 0
-    return cv2.warpAffine(np.ascontiguousarray(image), A, (size, size), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=(128, 128, 128))
+    return cv2.warpAffine(
+        np.ascontiguousarray(image),
+        A,
+        (size, size),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(128, 128, 128),
+    )
 
 
 class StepSampler(torch.utils.data.Sampler):
     """Global sample indices for steps start_step, start_step+1, ...: k = (step*world + rank)*batch + j."""
 
-    def __init__(self, batch_size: int, start_step: int = 0, end_step: int | None = None,
-                 rank: int = 0, world_size: int = 1):
+    def __init__(
+        self, batch_size: int, start_step: int = 0, end_step: int | None = None, rank: int = 0, world_size: int = 1
+    ):
         self.B, self.start, self.end, self.rank, self.world = batch_size, start_step, end_step, rank, world_size
 
     def __iter__(self):
@@ -329,19 +370,28 @@ def _worker_ignores_signals(_worker_id: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
-def make_loader(dataset: CropDataset, batch_size: int, start_step: int, end_step: int, workers: int = 0,
-                rank: int = 0, world_size: int = 1) -> torch.utils.data.DataLoader:
+def make_loader(
+    dataset: CropDataset,
+    batch_size: int,
+    start_step: int,
+    end_step: int,
+    workers: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+) -> torch.utils.data.DataLoader:
     """DataLoader yielding one batch per step; order is fixed by the sampler whatever the worker count."""
     sampler = StepSampler(batch_size, start_step, end_step, rank, world_size)
     kw = {}
     if workers > 0:
         kw = {"prefetch_factor": 4, "persistent_workers": False, "worker_init_fn": _worker_ignores_signals}
-    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
-                                       drop_last=True, **kw)
+    return torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, drop_last=True, **kw
+    )
 
 
-def render_references(renderer, batch: dict, objects: ObjectSet, size: int,
-                      device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+def render_references(
+    renderer, batch: dict, objects: ObjectSet, size: int, device: torch.device | str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """One renderer call for the whole batch at the pseudo initial poses with the crop intrinsics.
 
     -> render (B,3,S,S) float32 in [0,1], depth0 (B,S,S) float32 mm, both on `device`.
@@ -371,13 +421,15 @@ def heldout_batches(dataset: CropDataset, n: int, batch_size: int) -> list[dict]
     from torch.utils.data import default_collate
 
     items = [dataset[k] for k in range(n)]
-    return [default_collate(items[i:i + batch_size]) for i in range(0, n, batch_size)]
+    return [default_collate(items[i : i + batch_size]) for i in range(0, n, batch_size)]
 
 
 def points_error(T_pred: torch.Tensor, T_gt: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Mean distance of model points (B,N,3) under the two poses (B,4,4) -> (B,) mm (ADD)."""
     from scflow.geometry import transform_points
 
-    return (transform_points(T_pred.float(), points.float()) -
-            transform_points(T_gt.float(), points.float())).norm(dim=-1).mean(-1)
-
+    return (
+        (transform_points(T_pred.float(), points.float()) - transform_points(T_gt.float(), points.float()))
+        .norm(dim=-1)
+        .mean(-1)
+    )

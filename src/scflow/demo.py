@@ -7,6 +7,7 @@ demo checkpoint, evaluates initial and refined poses with `eval.api.evaluate`, a
 init.csv, refined.csv, report_init.json, report_refined.json, summary.json and one PNG per image
 (contours at the initial pose in red and at the refined pose in green, plus per-iteration strips).
 """
+
 from __future__ import annotations
 
 import os
@@ -29,8 +30,7 @@ def describe_protocol(name: str) -> str:
     from scflow.protocols import protocol_noise
 
     rot, xy, z = protocol_noise(name)
-    return (f"initial poses: GT + {name} noise (Euler N(0,{rot:g} deg) each, x/y N(0,{xy:g} mm), "
-            f"z N(0,{z:g} mm))")
+    return f"initial poses: GT + {name} noise (Euler N(0,{rot:g} deg) each, x/y N(0,{xy:g} mm), z N(0,{z:g} mm))"
 
 
 def _metric(report: dict, *names: str) -> float | None:
@@ -47,6 +47,7 @@ def _metric(report: dict, *names: str) -> float | None:
 def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: str | None = None) -> str:
     """The demo's short result table: ADD(-S)-0.1d (%), AR and ms per object for initial/refined poses,
     and (with `protocol`) a last line naming the noise of the initial poses."""
+
     def pct(v):
         return "   n/a" if v is None else f"{100 * v:6.1f}"
 
@@ -56,18 +57,29 @@ def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: 
     lines = [f"{'poses':10s} {'ADD(-S)-0.1d %':>15s} {'AR':>7s} {'ms/object':>10s}"]
     for name, rep, ms in (("initial", rep_init, None), ("refined", rep_ref, ms_per_object)):
         add = _metric(rep, "add_0.1d", "add(-s)_0.1d", "adds_0.1d", "add-s_0.1d")
-        lines.append(f"{name:10s} {pct(add):>15s} {ar(_metric(rep, 'ar', 'AR', 'bop19_average_recall')):>7s} "
-                     f"{'-' if ms is None else f'{ms:.1f}':>10s}")
+        lines.append(
+            f"{name:10s} {pct(add):>15s} {ar(_metric(rep, 'ar', 'AR', 'bop19_average_recall')):>7s} "
+            f"{'-' if ms is None else f'{ms:.1f}':>10s}"
+        )
     if protocol is not None:
         lines.append(describe_protocol(protocol))
     return "\n".join(lines)
 
 
-def run_demo(out_dir: str | os.PathLike = "scflow_demo", checkpoint: str = "demo", device: str = "auto",
-             seed: int = DEMO_SEED, iters: int | None = None, cycles: int = 1, figures: bool = True,
-             progress: bool = True, log: Callable[[str], None] = print,
-             dataset_dir: str | os.PathLike | None = None, split_name: str = "test",
-             protocol: str = DEMO_PROTOCOL) -> dict:
+def run_demo(
+    out_dir: str | os.PathLike = "scflow_demo",
+    checkpoint: str = "demo",
+    device: str = "auto",
+    seed: int = DEMO_SEED,
+    iters: int | None = None,
+    cycles: int = 1,
+    figures: bool = True,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    dataset_dir: str | os.PathLike | None = None,
+    split_name: str = "test",
+    protocol: str = DEMO_PROTOCOL,
+) -> dict:
     """Run the demo end to end; returns a summary dict (also written as summary.json).
 
     dataset_dir: a BOP dataset with GT to run on instead of the demo split (built on first use).
@@ -102,8 +114,9 @@ def run_demo(out_dir: str | os.PathLike = "scflow_demo", checkpoint: str = "demo
         info = None
     init = perturbed_initial_poses(split, protocol, seed, info)
     write_results_csv(out / "init.csv", init)
-    refined, summary = refine_estimates(refiner, split, init, progress=progress, where=str(out / "init.csv"),
-                                        warn=log, keep_iterations=figures)
+    refined, summary = refine_estimates(
+        refiner, split, init, progress=progress, where=str(out / "init.csv"), warn=log, keep_iterations=figures
+    )
     write_results_csv(out / "refined.csv", refined)
     rep_init = evaluate(root, split_name, init, out_json=out / "report_init.json")
     rep_ref = evaluate(root, split_name, refined, out_json=out / "report_refined.json")
@@ -111,18 +124,31 @@ def run_demo(out_dir: str | os.PathLike = "scflow_demo", checkpoint: str = "demo
     if figures:
         n_fig = write_figures(out, refiner, split, init, refined, summary["iter_poses"])
     table = format_table(rep_init, rep_ref, summary["ms_per_object"], protocol)
-    result = {"dataset": str(root), "checkpoint": refiner.name, "device": str(refiner.device),
-              "protocol": protocol, "noise": {"rot_std_deg": noise[0], "xy_std_mm": noise[1], "z_std_mm": noise[2]},
-              "seed": int(seed), "instances": summary["instances"], "images": summary["images"],
-              "passed_through": summary["passed_through"], "ms_per_object": summary["ms_per_object"],
-              "stages_s": summary["stages_s"], "iters": refiner.iters, "cycles": refiner.cycles,
-              "initial": {"add_0.1d": _metric(rep_init, "add_0.1d"), "ar": _metric(rep_init, "ar")},
-              "refined": {"add_0.1d": _metric(rep_ref, "add_0.1d"), "ar": _metric(rep_ref, "ar")},
-              "figures": n_fig, "wall_s": time.perf_counter() - t_start}
+    result = {
+        "dataset": str(root),
+        "checkpoint": refiner.name,
+        "device": str(refiner.device),
+        "protocol": protocol,
+        "noise": {"rot_std_deg": noise[0], "xy_std_mm": noise[1], "z_std_mm": noise[2]},
+        "seed": int(seed),
+        "instances": summary["instances"],
+        "images": summary["images"],
+        "passed_through": summary["passed_through"],
+        "ms_per_object": summary["ms_per_object"],
+        "stages_s": summary["stages_s"],
+        "iters": refiner.iters,
+        "cycles": refiner.cycles,
+        "initial": {"add_0.1d": _metric(rep_init, "add_0.1d"), "ar": _metric(rep_init, "ar")},
+        "refined": {"add_0.1d": _metric(rep_ref, "add_0.1d"), "ar": _metric(rep_ref, "ar")},
+        "figures": n_fig,
+        "wall_s": time.perf_counter() - t_start,
+    }
     write_json_atomic(out / "summary.json", _jsonable(result))
     log(table)
-    log(f"wrote {out}/init.csv, refined.csv, report_init.json, report_refined.json and {n_fig} pictures "
-        f"({result['wall_s']:.0f} s)")
+    log(
+        f"wrote {out}/init.csv, refined.csv, report_init.json, report_refined.json and {n_fig} pictures "
+        f"({result['wall_s']:.0f} s)"
+    )
     result["table"] = table
     return result
 
@@ -141,11 +167,14 @@ def write_figures(out: Path, refiner, split, init: list, refined: list, iter_pos
         T0 = np.stack([_pose(init[r]) for r in rows])
         T1 = np.stack([_pose(refined[r]) for r in rows])
         n_it = len(iter_poses[rows[0]]) if rows[0] in iter_poses else 0
-        its = [torch.from_numpy(np.stack([iter_poses[r][k] if r in iter_poses else T0[j]
-                                          for j, r in enumerate(rows)])) for k in range(n_it)]
+        its = [
+            torch.from_numpy(np.stack([iter_poses[r][k] if r in iter_poses else T0[j] for j, r in enumerate(rows)]))
+            for k in range(n_it)
+        ]
         pts = [refiner.points(o) for o in ids]
-        fig = refinement_figure(refiner.renderer, img, K, ids, torch.from_numpy(T0), torch.from_numpy(T1),
-                                its or None, pts)
+        fig = refinement_figure(
+            refiner.renderer, img, K, ids, torch.from_numpy(T0), torch.from_numpy(T1), its or None, pts
+        )
         save_png(out / f"{s:06d}_{im:06d}.png", fig)
     return len(by_image)
 

@@ -1,4 +1,5 @@
 """Typed exceptions. Every user-facing failure is one of these; the CLI prints str(err) on one line, exit 2."""
+
 from __future__ import annotations
 
 

@@ -11,6 +11,7 @@
 
 Pair k is a pure function of (seed, k), as scflow.data.CropDataset's samples are.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,9 +30,15 @@ def translation(tx: float, ty: float) -> np.ndarray:
     return np.array([[1.0, 0.0, tx], [0.0, 1.0, ty], [0.0, 0.0, 1.0]])
 
 
-def random_homography(rng: np.random.Generator, centre: tuple[float, float], max_rot_deg: float,
-                      scale: tuple[float, float], max_shift_px: float, perspective: float,
-                      size: int) -> np.ndarray:
+def random_homography(
+    rng: np.random.Generator,
+    centre: tuple[float, float],
+    max_rot_deg: float,
+    scale: tuple[float, float],
+    max_shift_px: float,
+    perspective: float,
+    size: int,
+) -> np.ndarray:
     """(3,3) float64 homography (image-1 px -> image-2 px) about `centre` (u, v): rotation up to
     max_rot_deg, isotropic scale in `scale`, then the centre moves by up to max_shift_px per axis.
     `perspective` bounds the projective row as a fraction of the image half-size (0.05: the homogeneous
@@ -62,8 +69,14 @@ def sample_bilinear(img: np.ndarray, flow: np.ndarray, border: float = 0.0) -> n
     """img (S,S[,C]) float32 sampled at p + flow(p) (flow (2,S,S)), bilinear, outside = border."""
     S = flow.shape[1]
     v, u = np.mgrid[0:S, 0:S].astype(np.float32)
-    return cv2.remap(np.ascontiguousarray(img, np.float32), u + flow[0], v + flow[1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    return cv2.remap(
+        np.ascontiguousarray(img, np.float32),
+        u + flow[0],
+        v + flow[1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=border,
+    )
 
 
 # ------------------------------------------------------------------------------------------ pairs
@@ -77,25 +90,26 @@ class PairParams:
     of zero flow's after 400 steps; with these (mean flow ~10 px) its training EPE is 10% below zero
     flow's after 150 steps (batch 8, constant lr 4e-3)."""
 
-    max_rot_deg: float = 10.0             # background homography
+    max_rot_deg: float = 10.0  # background homography
     scale: tuple = (0.9, 1.1)
-    max_shift: float = 0.2                # of S, per axis
+    max_shift: float = 0.2  # of S, per axis
     perspective: float = 0.05
-    fg_max_rot_deg: float = 20.0          # each foreground layer's own homography (about its centre)
+    fg_max_rot_deg: float = 20.0  # each foreground layer's own homography (about its centre)
     fg_scale: tuple = (0.9, 1.1)
     fg_max_shift: float = 0.25
-    layers: tuple = (1, 2)                # foreground layers per pair, inclusive range
-    fg_size: tuple = (0.25, 0.6)          # foreground extent (diameter) as a fraction of S
-    p_object: float = 0.7                 # share of rendered-object layers when objects are given
-    sprite_views: int = 128               # rendered views per process (random pose and light)
-    margin: float = 0.25                  # canvas margin around the image (fraction of S): no borders
+    layers: tuple = (1, 2)  # foreground layers per pair, inclusive range
+    fg_size: tuple = (0.25, 0.6)  # foreground extent (diameter) as a fraction of S
+    p_object: float = 0.7  # share of rendered-object layers when objects are given
+    sprite_views: int = 128  # rendered views per process (random pose and light)
+    margin: float = 0.25  # canvas margin around the image (fraction of S): no borders
     hsv_jitter: tuple = (0.03, 0.3, 0.3)  # independently per image (augment.hsv_jitter)
     noise_std: float = 0.02
     p_blur: float = 0.2
 
     def __post_init__(self) -> None:
-        self.scale, self.fg_scale, self.fg_size = (tuple(float(x) for x in t)
-                                                   for t in (self.scale, self.fg_scale, self.fg_size))
+        self.scale, self.fg_scale, self.fg_size = (
+            tuple(float(x) for x in t) for t in (self.scale, self.fg_scale, self.fg_size)
+        )
         self.layers = tuple(int(x) for x in self.layers)
         self.hsv_jitter = tuple(float(x) for x in self.hsv_jitter)
         if len(self.layers) != 2 or not 0 <= self.layers[0] <= self.layers[1]:
@@ -112,8 +126,7 @@ class Sprites:
     extent: float
 
 
-def render_sprites(meshes: dict, diameters: dict, n: int, size: int, seed: int,
-                   renderer: str = "auto") -> Sprites:
+def render_sprites(meshes: dict, diameters: dict, n: int, size: int, seed: int, renderer: str = "auto") -> Sprites:
     """n views of the meshes ({obj_id: Mesh}, {obj_id: diameter mm}) at random rotations and lights,
     each object centred with its diameter spanning 0.8 * size px; deterministic in seed."""
     from scflow.geometry import make_pose, random_rotation
@@ -130,12 +143,24 @@ def render_sprites(meshes: dict, diameters: dict, n: int, size: int, seed: int,
     obj = [ids[int(i)] for i in rng.integers(len(ids), size=n)]
     z = torch.tensor([f * diameters[o] / (0.8 * size) for o in obj], dtype=torch.float32)
     T = make_pose(random_rotation(n, generator=g), torch.stack([torch.zeros(n), torch.zeros(n), z], 1))
-    lights = [Light(direction=(float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1)), -float(rng.uniform(0.5, 1.5))),
-                    ambient=float(a), diffuse=1.0 - float(a)) for a in rng.uniform(0.3, 0.6, n)]
+    lights = [
+        Light(
+            direction=(float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1)), -float(rng.uniform(0.5, 1.5))),
+            ambient=float(a),
+            diffuse=1.0 - float(a),
+        )
+        for a in rng.uniform(0.3, 0.6, n)
+    ]
     rgb, mask = [], []
     for i in range(0, n, 32):  # one renderer call per chunk
-        out = r.render(obj[i:i + 32], T[i:i + 32], K[None].expand(len(obj[i:i + 32]), 3, 3), (size, size),
-                       light=lights[i:i + 32], xyz=False)
+        out = r.render(
+            obj[i : i + 32],
+            T[i : i + 32],
+            K[None].expand(len(obj[i : i + 32]), 3, 3),
+            (size, size),
+            light=lights[i : i + 32],
+            xyz=False,
+        )
         rgb.append((out.rgb.clamp(0, 1) * 255 + 0.5).to(torch.uint8).cpu().numpy())
         mask.append(out.mask.cpu().numpy())
     return Sprites(np.concatenate(rgb), np.concatenate(mask), 0.8 * size)
@@ -162,8 +187,9 @@ def _texture(rng: np.random.Generator, C: int, images) -> np.ndarray:
     return make_background(rng, C, C, images).astype(np.float32) / 255.0
 
 
-def _sprite_layer(rng: np.random.Generator, sprites: Sprites, C: int, centre: np.ndarray,
-                  diameter: float) -> tuple[np.ndarray, np.ndarray]:
+def _sprite_layer(
+    rng: np.random.Generator, sprites: Sprites, C: int, centre: np.ndarray, diameter: float
+) -> tuple[np.ndarray, np.ndarray]:
     """A random sprite placed on the canvas (similarity: scale to `diameter` px, random in-plane
     rotation) -> (rgb (C,C,3) float32, alpha (C,C) bool)."""
     i = int(rng.integers(len(sprites.rgb)))
@@ -171,14 +197,16 @@ def _sprite_layer(rng: np.random.Generator, sprites: Sprites, C: int, centre: np
     M = cv2.getRotationMatrix2D(((s - 1) / 2, (s - 1) / 2), float(rng.uniform(-180, 180)), diameter / sprites.extent)
     M[:, 2] += centre - (s - 1) / 2
     a = cv2.warpAffine(sprites.mask[i].astype(np.float32), M, (C, C), flags=cv2.INTER_LINEAR)
-    pre = cv2.warpAffine(sprites.rgb[i].astype(np.float32) / 255.0 * sprites.mask[i][..., None], M, (C, C),
-                         flags=cv2.INTER_LINEAR)
+    pre = cv2.warpAffine(
+        sprites.rgb[i].astype(np.float32) / 255.0 * sprites.mask[i][..., None], M, (C, C), flags=cv2.INTER_LINEAR
+    )
     # premultiplied: the colour at the silhouette is the object's, not a blend with the black render background
     return pre / np.maximum(a, 1e-6)[..., None], a >= 0.5
 
 
-def make_pair(rng: np.random.Generator, size: int, params: PairParams, images=None,
-              sprites: Sprites | None = None) -> dict:
+def make_pair(
+    rng: np.random.Generator, size: int, params: PairParams, images=None, sprites: Sprites | None = None
+) -> dict:
     """One synthetic pair before photometric jitter -> dict(img1, img2 (S,S,3) float32 [0,1],
     flow (2,S,S) float32 image 1 -> image 2, valid (S,S) bool, labels (S,S) int (0 background, l layer l
     in front), H (L+1,3,3) the layers' homographies in image px).
@@ -194,8 +222,11 @@ def make_pair(rng: np.random.Generator, size: int, params: PairParams, images=No
     centre = np.array([(S - 1) / 2, (S - 1) / 2])
     rgb = [_texture(rng, C, images)]
     alpha = [np.ones((C, C), bool)]
-    Hs = [random_homography(rng, tuple(centre), params.max_rot_deg, params.scale, params.max_shift * S,
-                            params.perspective, S)]
+    Hs = [
+        random_homography(
+            rng, tuple(centre), params.max_rot_deg, params.scale, params.max_shift * S, params.perspective, S
+        )
+    ]
     for _ in range(int(rng.integers(params.layers[0], params.layers[1] + 1))):
         c = rng.uniform(0.15 * S, 0.85 * S, 2)  # image-1 px
         diameter = float(rng.uniform(*params.fg_size)) * S
@@ -206,40 +237,50 @@ def make_pair(rng: np.random.Generator, size: int, params: PairParams, images=No
             col = _texture(rng, C, images)
         rgb.append(col)
         alpha.append(a)
-        Hs.append(random_homography(rng, tuple(c), params.fg_max_rot_deg, params.fg_scale,
-                                    params.fg_max_shift * S, params.perspective, S))
+        Hs.append(
+            random_homography(
+                rng, tuple(c), params.fg_max_rot_deg, params.fg_scale, params.fg_max_shift * S, params.perspective, S
+            )
+        )
     win = (slice(m, m + S), slice(m, m + S))
     img1 = np.zeros((S, S, 3), np.float32)
     img2 = np.zeros((S, S, 3), np.float32)
     lab1 = np.zeros((S, S), np.int64)
     lab2 = np.zeros((S, S), np.int64)
-    for l, (col, a, H) in enumerate(zip(rgb, alpha, Hs)):
+    for layer, (col, a, H) in enumerate(zip(rgb, alpha, Hs)):
         a1 = a[win]
         np.copyto(img1, col[win], where=a1[..., None])
-        lab1[a1] = l
+        lab1[a1] = layer
         W = H @ translation(-m, -m)  # canvas px -> image-2 px
-        if l == 0:  # opaque everywhere: no alpha to carry
+        if layer == 0:  # opaque everywhere: no alpha to carry
             img2[:] = cv2.warpPerspective(col, W, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
             continue
         af = a.astype(np.float32)
         a2 = cv2.warpPerspective(af, W, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        pre = cv2.warpPerspective(col * af[..., None], W, (S, S), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT)
+        pre = cv2.warpPerspective(
+            col * af[..., None], W, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        )
         hard = a2 >= 0.5
         np.copyto(img2, pre / np.maximum(a2, 1e-6)[..., None], where=hard[..., None])
-        lab2[hard] = l
+        lab2[hard] = layer
     flow = np.zeros((2, S, S), np.float32)
     valid = np.zeros((S, S), bool)
-    for l, H in enumerate(Hs):
-        sel = lab1 == l
+    for layer, H in enumerate(Hs):
+        sel = lab1 == layer
         if not sel.any():
             continue
         f, ok = homography_flow(H, S)
-        own = sample_bilinear((lab2 == l).astype(np.float32), f)  # 1 only if all 4 neighbours are layer l
+        own = sample_bilinear((lab2 == layer).astype(np.float32), f)  # 1 only if all 4 neighbours are layer layer
         flow[:, sel] = f[:, sel]
         valid |= sel & ok & (own > 1.0 - 1e-4)
-    return {"img1": np.clip(img1, 0, 1), "img2": np.clip(img2, 0, 1), "flow": flow, "valid": valid,
-            "labels": lab1, "H": np.stack(Hs)}
+    return {
+        "img1": np.clip(img1, 0, 1),
+        "img2": np.clip(img2, 0, 1),
+        "flow": flow,
+        "valid": valid,
+        "labels": lab1,
+        "H": np.stack(Hs),
+    }
 
 
 def pair_rng(seed: int, k: int, heldout: bool = False) -> np.random.Generator:
@@ -255,9 +296,17 @@ class PairDataset(torch.utils.data.Dataset):
     `objects_dir` meshes are made lazily once per process (workers render their own: no GL context
     crosses a fork)."""
 
-    def __init__(self, crop_size: int, seed: int, params: PairParams | None = None,
-                 backgrounds: str | None = None, objects_dir: str | None = None, heldout: bool = False,
-                 renderer: str = "auto", jitter: bool = True):
+    def __init__(
+        self,
+        crop_size: int,
+        seed: int,
+        params: PairParams | None = None,
+        backgrounds: str | None = None,
+        objects_dir: str | None = None,
+        heldout: bool = False,
+        renderer: str = "auto",
+        jitter: bool = True,
+    ):
         from scflow.backgrounds import ImageBackgrounds
 
         self.S, self.seed, self.heldout, self.jitter = int(crop_size), int(seed), bool(heldout), bool(jitter)
@@ -279,8 +328,10 @@ class PairDataset(torch.utils.data.Dataset):
         if self.meshes is None:
             return None
         if self._sprites is None or self._sprites[0] != os.getpid():
-            self._sprites = (os.getpid(), render_sprites(self.meshes, self.diameters, self.params.sprite_views,
-                                                         self.S, self.seed, self.renderer))
+            self._sprites = (
+                os.getpid(),
+                render_sprites(self.meshes, self.diameters, self.params.sprite_views, self.S, self.seed, self.renderer),
+            )
         return self._sprites[1]
 
     def pair(self, k: int) -> tuple[dict, np.random.Generator]:
@@ -299,8 +350,14 @@ class PairDataset(torch.utils.data.Dataset):
 
         def chw(x):
             return torch.from_numpy(np.ascontiguousarray(x, np.float32)).permute(2, 0, 1).contiguous()
-        return {"real": chw(img2), "render": chw(img1), "flow": torch.from_numpy(p["flow"]),
-                "valid": torch.from_numpy(p["valid"]), "k": torch.tensor(int(k), dtype=torch.long)}
+
+        return {
+            "real": chw(img2),
+            "render": chw(img1),
+            "flow": torch.from_numpy(p["flow"]),
+            "valid": torch.from_numpy(p["valid"]),
+            "k": torch.tensor(int(k), dtype=torch.long),
+        }
 
 
 def heldout_batches(dataset: PairDataset, n: int, batch_size: int) -> list[dict]:
@@ -308,4 +365,4 @@ def heldout_batches(dataset: PairDataset, n: int, batch_size: int) -> list[dict]
     from torch.utils.data import default_collate
 
     items = [dataset[k] for k in range(n)]
-    return [default_collate(items[i:i + batch_size]) for i in range(0, n, batch_size)]
+    return [default_collate(items[i : i + batch_size]) for i in range(0, n, batch_size)]

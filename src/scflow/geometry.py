@@ -3,6 +3,7 @@
 Conventions (docs/architecture.md): millimetres; poses map model -> camera (x_c = R x_m + t) as (B,4,4);
 OpenCV camera; pixel centres at integer coordinates; flow channel 0 = du, 1 = dv, target minus source.
 """
+
 from __future__ import annotations
 
 import math
@@ -121,12 +122,15 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
     r = sq.clamp_min(1e-12).sqrt()  # 2*|q_i|
     d21, d02, d10 = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
     s21, s02, s10 = m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 0] + m[..., 0, 1]
-    cand = torch.stack([
-        torch.stack([r[..., 0] ** 2, d21, d02, d10], -1) / (2 * r[..., 0, None]),
-        torch.stack([d21, r[..., 1] ** 2, s10, s02], -1) / (2 * r[..., 1, None]),
-        torch.stack([d02, s10, r[..., 2] ** 2, s21], -1) / (2 * r[..., 2, None]),
-        torch.stack([d10, s02, s21, r[..., 3] ** 2], -1) / (2 * r[..., 3, None]),
-    ], -2)  # (B,4 candidates,4)
+    cand = torch.stack(
+        [
+            torch.stack([r[..., 0] ** 2, d21, d02, d10], -1) / (2 * r[..., 0, None]),
+            torch.stack([d21, r[..., 1] ** 2, s10, s02], -1) / (2 * r[..., 1, None]),
+            torch.stack([d02, s10, r[..., 2] ** 2, s21], -1) / (2 * r[..., 2, None]),
+            torch.stack([d10, s02, s21, r[..., 3] ** 2], -1) / (2 * r[..., 3, None]),
+        ],
+        -2,
+    )  # (B,4 candidates,4)
     best = sq.argmax(-1)
     q = torch.gather(cand, -2, best[..., None, None].expand(best.shape + (1, 4)))[..., 0, :]
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
@@ -137,10 +141,20 @@ def quaternion_to_matrix(q: Tensor) -> Tensor:
     """q (B,4) [w, x, y, z] (normalised here) -> R (B,3,3)."""
     q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
-    R = torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
+    R = torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    )
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
@@ -154,15 +168,16 @@ def matrix_to_axis_angle(R: Tensor) -> Tensor:
     ang = 2.0 * torch.atan2(s, w)
     # angle/s -> 2/w (1 - s^2/(3 w^2)) as s -> 0 (w ~ 1 there).
     ws = torch.where(small, w, torch.ones_like(w))  # keep the unused branch finite (w = 0 at pi)
-    f = torch.where(small, 2.0 / ws - 2.0 * s * s / (3.0 * ws ** 3), ang / ss)
+    f = torch.where(small, 2.0 / ws - 2.0 * s * s / (3.0 * ws**3), ang / ss)
     return v * f[..., None]
 
 
 def _axis_rot(a: Tensor, axis: str) -> Tensor:
     c, s = torch.cos(a), torch.sin(a)
     o, z = torch.ones_like(a), torch.zeros_like(a)
-    rows = {"x": [o, z, z, z, c, -s, z, s, c], "y": [c, z, s, z, o, z, -s, z, c],
-            "z": [c, -s, z, s, c, z, z, z, o]}[axis]
+    rows = {"x": [o, z, z, z, c, -s, z, s, c], "y": [c, z, s, z, o, z, -s, z, c], "z": [c, -s, z, s, c, z, z, z, o]}[
+        axis
+    ]
     return torch.stack(rows, -1).reshape(a.shape + (3, 3))
 
 
@@ -193,8 +208,7 @@ def geodesic_angle(R1: Tensor, R2: Tensor) -> Tensor:
     return torch.atan2(s, c.clamp(-1.0, 1.0))
 
 
-def random_rotation(n: int, generator: torch.Generator | None = None, device=None,
-                    dtype=torch.float32) -> Tensor:
+def random_rotation(n: int, generator: torch.Generator | None = None, device=None, dtype=torch.float32) -> Tensor:
     """n rotations uniform on SO(3) (normalised Gaussian quaternions) -> (n,3,3). Drawn on CPU."""
     q = torch.randn(n, 4, generator=generator, dtype=torch.float64)
     return quaternion_to_matrix(q).to(device=device, dtype=dtype)
@@ -221,8 +235,9 @@ def backproject(uv: Tensor, z: Tensor, K: Tensor) -> Tensor:
 
 def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> Tensor:
     """(H,W,2) grid of pixel centres: [..., 0] = u = column, [..., 1] = v = row (integers)."""
-    v, u = torch.meshgrid(torch.arange(H, device=device, dtype=dtype),
-                          torch.arange(W, device=device, dtype=dtype), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(H, device=device, dtype=dtype), torch.arange(W, device=device, dtype=dtype), indexing="ij"
+    )
     return torch.stack([u, v], -1)
 
 
@@ -259,8 +274,15 @@ def flow_between_poses(depth0: Tensor, K: Tensor, T0: Tensor, T1: Tensor) -> tup
     return pose_induced_flow(X, valid, K, T1), valid
 
 
-def gt_flow(depth0: Tensor, K: Tensor, T0: Tensor, T_gt: Tensor, visib_mask: Tensor,
-            max_flow: float = 400.0, visib_thresh: float = 0.9) -> tuple[Tensor, Tensor]:
+def gt_flow(
+    depth0: Tensor,
+    K: Tensor,
+    T0: Tensor,
+    T_gt: Tensor,
+    visib_mask: Tensor,
+    max_flow: float = 400.0,
+    visib_thresh: float = 0.9,
+) -> tuple[Tensor, Tensor]:
     """Ground-truth flow from the render at T0 to the real image at T_gt, with occlusion filtering.
 
     depth0 (B,H,W) rendered at T0; visib_mask (B,H,W) real visible mask in the same crop (float or bool).
@@ -275,8 +297,9 @@ def gt_flow(depth0: Tensor, K: Tensor, T0: Tensor, T_gt: Tensor, visib_mask: Ten
     target = pixel_grid(H, W, depth0.device, depth0.dtype) + flow.permute(0, 2, 3, 1)  # (B,H,W,2)
     size = torch.tensor([W, H], device=depth0.device, dtype=depth0.dtype)
     grid = (target + 0.5) / size * 2.0 - 1.0
-    vis = torch.nn.functional.grid_sample(visib_mask.to(depth0.dtype)[:, None], grid, mode="bilinear",
-                                          padding_mode="zeros", align_corners=False)[:, 0]
+    vis = torch.nn.functional.grid_sample(
+        visib_mask.to(depth0.dtype)[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )[:, 0]
     mag = torch.linalg.vector_norm(flow, dim=1)
     valid = valid & (vis >= visib_thresh) & (mag <= max_flow)
     flow = torch.where(valid[:, None], flow, torch.zeros_like(flow))
@@ -326,15 +349,25 @@ def apply_pose_update(T_prev: Tensor, rot6d: Tensor, d: Tensor, detach_z: bool =
 # ---------------------------------------------------------------------------------- pose perturbation
 def _sample_noise(n: int, g, rot_std_deg, xy_std, z_std) -> tuple[Tensor, Tensor]:
     ang = torch.randn(n, 3, generator=g, dtype=torch.float64) * math.radians(rot_std_deg)
-    dt = torch.randn(n, 3, generator=g, dtype=torch.float64) * torch.tensor([xy_std, xy_std, z_std],
-                                                                             dtype=torch.float64)
+    dt = torch.randn(n, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [xy_std, xy_std, z_std], dtype=torch.float64
+    )
     return euler_to_matrix(ang, "xyz"), dt
 
 
-def perturb_pose(T: Tensor, rot_std_deg: float = 15.0, xy_std: float = 15.0, z_std: float = 50.0,
-                 max_angle_deg: float = 45.0, max_t: float = 200.0, generator: torch.Generator | None = None,
-                 points: Tensor | None = None, diameter: Tensor | None = None, max_add: float = 1.0,
-                 max_tries: int = 100) -> Tensor:
+def perturb_pose(
+    T: Tensor,
+    rot_std_deg: float = 15.0,
+    xy_std: float = 15.0,
+    z_std: float = 50.0,
+    max_angle_deg: float = 45.0,
+    max_t: float = 200.0,
+    generator: torch.Generator | None = None,
+    points: Tensor | None = None,
+    diameter: Tensor | None = None,
+    max_add: float = 1.0,
+    max_tries: int = 100,
+) -> Tensor:
     """Pseudo initial poses around T (B,4,4) as in SCFlow training -> (B,4,4).
 
     Three Euler angles ~ N(0, rot_std_deg) each, composed in the camera frame (R0 = dR @ R); t0 = t + dt,
@@ -368,8 +401,7 @@ def perturb_pose(T: Tensor, rot_std_deg: float = 15.0, xy_std: float = 15.0, z_s
     return out.to(device=T.device, dtype=T.dtype)
 
 
-def add_pose_noise(T: Tensor, rot_deg: float, trans_mm: float,
-                   generator: torch.Generator | None = None) -> Tensor:
+def add_pose_noise(T: Tensor, rot_deg: float, trans_mm: float, generator: torch.Generator | None = None) -> Tensor:
     """Fixed-magnitude noise for robustness studies: T (B,4,4) -> (B,4,4) rotated by exactly rot_deg about
     a uniformly random camera-frame axis (about the model origin) and shifted by trans_mm in a random
     direction."""

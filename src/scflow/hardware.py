@@ -3,6 +3,7 @@ the GPU and the load average, for the benchmark scripts' JSON provenance.
 
 Reads /proc/cpuinfo on Linux; elsewhere the CPU fields fall back to `platform` (bf16 support: False).
 """
+
 from __future__ import annotations
 
 import os
@@ -73,7 +74,16 @@ def describe(device=None) -> dict:
         gpu = torch.cuda.get_device_name(0)
     elif dev is not None and dev.type == "cuda":
         gpu = torch.cuda.get_device_name(dev)
-    return {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "torch": torch.__version__, "cuda": torch.version.cuda, "gpu": gpu,
-            "python": sys.version.split()[0], "platform": platform.platform(),
-            "numpy": _version("numpy"), "opencv": _version("cv2"), "load_average": load_average()}
+    return {
+        "cpu": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "gpu": gpu,
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "numpy": _version("numpy"),
+        "opencv": _version("cv2"),
+        "load_average": load_average(),
+    }

@@ -1,5 +1,6 @@
 """`scflow train --init-from`: start a run from another checkpoint's weights (fine-tuning, another ablation
 variant of the same architecture, or another crop size), with a fresh optimiser and schedule."""
+
 from __future__ import annotations
 
 import torch
@@ -7,8 +8,17 @@ import torch
 from scflow.errors import CheckpointError
 
 # Fields that do not change the weights' shapes or meaning: an ablation variant may start from another's.
-_VARIANT_FIELDS = {"name", "lookup", "pose", "iters", "pnp_reproj_px", "pnp_iters", "pnp_max_points",
-                   "pnp_min_points", "detach_mask"}
+_VARIANT_FIELDS = {
+    "name",
+    "lookup",
+    "pose",
+    "iters",
+    "pnp_reproj_px",
+    "pnp_iters",
+    "pnp_max_points",
+    "pnp_min_points",
+    "detach_mask",
+}
 
 
 def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
@@ -25,13 +35,17 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     # Same resolution as `scflow refine --checkpoint`: a stem, a .json, a run folder or a shipped name (demo).
     net, src_cfg, _ = ckpt.load_model_for_inference(path, "cpu")
     a, b = config_to_dict(src_cfg)["model"], config_to_dict(mcfg)["model"]
-    same = set(_VARIANT_FIELDS) | {"crop_size"} | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
+    same = (
+        set(_VARIANT_FIELDS)
+        | {"crop_size"}
+        | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
+    )
     diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
     if diff:
-        raise CheckpointError(str(path), f"--init-from: architecture differs from the requested one in "
-                                         f"{', '.join(diff)}")
-    src = {k: v for k, v in net.state_dict().items()
-           if not (k.startswith("pose_head.") and model.pose_head is None)}
+        raise CheckpointError(
+            str(path), f"--init-from: architecture differs from the requested one in {', '.join(diff)}"
+        )
+    src = {k: v for k, v in net.state_dict().items() if not (k.startswith("pose_head.") and model.pose_head is None)}
     own = model.state_dict()
     for k, v in list(src.items()):
         if k in own and own[k].shape != v.shape and k.startswith("pose_head.") and k.endswith("fc.0.weight"):
@@ -49,16 +63,17 @@ def _resize_flat_fc(w: torch.Tensor, shape: torch.Size, channels: int) -> torch.
     cell: on a map that is constant within each old cell the layer gives the old output, so a head
     trained at one crop size starts a run at another where it left off, not from scratch."""
     out, s2, n2 = w.shape[0], w.shape[1] // channels, shape[1] // channels
-    s, n = round(s2 ** 0.5), round(n2 ** 0.5)
+    s, n = round(s2**0.5), round(n2**0.5)
     if s * s * channels != w.shape[1] or n * n * channels != shape[1] or out != shape[0]:
         raise CheckpointError("--init-from", f"pose head FC {tuple(w.shape)} cannot be resized to {tuple(shape)}")
-    src = _nearest_source(s, n).flatten()                       # (n*n,) old cell of each new cell
-    count = torch.bincount(src, minlength=s * s).to(w.dtype)    # new cells per old cell
+    src = _nearest_source(s, n).flatten()  # (n*n,) old cell of each new cell
+    count = torch.bincount(src, minlength=s * s).to(w.dtype)  # new cells per old cell
     return (w.reshape(out, channels, s * s)[:, :, src] / count[src]).reshape(shape)
 
 
 def _nearest_source(s: int, n: int) -> torch.Tensor:
     """(n,n) long: the index of the old s x s cell each new cell copies under nearest interpolation."""
-    idx = torch.nn.functional.interpolate(torch.arange(s * s, dtype=torch.float32).reshape(1, 1, s, s),
-                                          size=(n, n), mode="nearest")
+    idx = torch.nn.functional.interpolate(
+        torch.arange(s * s, dtype=torch.float32).reshape(1, 1, s, s), size=(n, n), mode="nearest"
+    )
     return idx.reshape(n, n).long()

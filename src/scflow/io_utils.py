@@ -1,4 +1,5 @@
 """Atomic file writing: outputs appear complete or not at all (write to a temp file, fsync, rename)."""
+
 from __future__ import annotations
 
 import contextlib

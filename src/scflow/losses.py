@@ -3,6 +3,7 @@ loss over valid pixels, visibility-mask L1 loss, and the gamma-weighted sequence
 
 Per-sample losses are averaged over the batch, so every object crop weighs the same whatever its size.
 """
+
 from __future__ import annotations
 
 import torch
@@ -22,13 +23,11 @@ def _nearest_dist(gt: Tensor, pred: Tensor, norm: str) -> Tensor:
     """For each gt point the distance to the nearest pred point: (B,N,3), (B,M,3) -> (B,N)."""
     # Centring both sets on the GT centroid keeps the pairwise distances precise in float32.
     c = gt.mean(1, keepdim=True)
-    d = torch.cdist(gt - c, pred - c, p=1.0 if norm == "l1" else 2.0,
-                    compute_mode="donot_use_mm_for_euclid_dist")
+    d = torch.cdist(gt - c, pred - c, p=1.0 if norm == "l1" else 2.0, compute_mode="donot_use_mm_for_euclid_dist")
     return d.min(-1).values
 
 
-def point_match_distance(P_gt: Tensor, P_pred: Tensor, symmetric: Tensor | None = None,
-                         norm: str = "l2") -> Tensor:
+def point_match_distance(P_gt: Tensor, P_pred: Tensor, symmetric: Tensor | None = None, norm: str = "l2") -> Tensor:
     """Mean distance between transformed point sets (B,N,3) -> (B,).
 
     Non-symmetric samples: point i with point i (ADD). Symmetric samples (symmetric (B,) bool): each GT point
@@ -50,8 +49,14 @@ def _normalise(loss: Tensor, diameter: Tensor | None) -> Tensor:
     return loss / torch.as_tensor(diameter, dtype=loss.dtype, device=loss.device).reshape(-1)
 
 
-def pose_point_loss(T_pred: Tensor, T_gt: Tensor, points: Tensor, diameter: Tensor | None = None,
-                    symmetric: Tensor | None = None, norm: str = "l2") -> Tensor:
+def pose_point_loss(
+    T_pred: Tensor,
+    T_gt: Tensor,
+    points: Tensor,
+    diameter: Tensor | None = None,
+    symmetric: Tensor | None = None,
+    norm: str = "l2",
+) -> Tensor:
     """Point-matching pose loss (paper): T_pred, T_gt (B,4,4), points (B,N,3) model mm, diameter (B,) mm
     or None (no normalisation), symmetric (B,) bool -> (B,) mean point distance [/ diameter]."""
     loss = point_match_distance(transform_points(T_gt, points), transform_points(T_pred, points), symmetric, norm)
@@ -64,8 +69,14 @@ def _with_t(T: Tensor, t: Tensor) -> Tensor:
     return out
 
 
-def disentangled_pose_loss(T_pred: Tensor, T_gt: Tensor, points: Tensor, diameter: Tensor | None = None,
-                           symmetric: Tensor | None = None, norm: str = "l1") -> Tensor:
+def disentangled_pose_loss(
+    T_pred: Tensor,
+    T_gt: Tensor,
+    points: Tensor,
+    diameter: Tensor | None = None,
+    symmetric: Tensor | None = None,
+    norm: str = "l1",
+) -> Tensor:
     """Disentangled point loss (authors' choice) -> (B,): the sum of three point-matching terms, each
     replacing one part of the GT pose by the prediction:
     rotation (R_pred, t_gt; nearest-point matching for symmetric samples), image-plane centre
@@ -125,9 +136,17 @@ def sequence_weights(n: int, gamma: float) -> list[float]:
     return [gamma ** (n - k) for k in range(1, n + 1)]
 
 
-def sequence_loss(outputs: dict, T_gt: Tensor, points: Tensor, diameter: Tensor, symmetric: Tensor | None,
-                  flow_gt: Tensor, flow_valid: Tensor, render_mask: Tensor,
-                  cfg: TrainConfig | None = None) -> tuple[Tensor, dict]:
+def sequence_loss(
+    outputs: dict,
+    T_gt: Tensor,
+    points: Tensor,
+    diameter: Tensor,
+    symmetric: Tensor | None,
+    flow_gt: Tensor,
+    flow_valid: Tensor,
+    render_mask: Tensor,
+    cfg: TrainConfig | None = None,
+) -> tuple[Tensor, dict]:
     """sum_k gamma^(N-k) (w_pose L_pose^k + w_flow L_flow^k + w_mask L_mask^k) over the N iterations.
 
     outputs: SCFlow.forward's dict (empty `poses` -> no pose term, e.g. PnP variants in training; empty

@@ -1,5 +1,6 @@
 """Meshes in millimetres: one `Mesh` type for every file format (loading is in `load_mesh`; `load_ply_vertices`
 reads only a PLY's vertices, in float64 as stored, for the evaluation)."""
+
 from __future__ import annotations
 
 import io
@@ -103,9 +104,22 @@ def _exact_diameter(pts: np.ndarray, max_entries: int = 1 << 22) -> float:
 # ---------------------------------------------------------------------------------------------- loading
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -125,7 +139,7 @@ def _ply_header(data: bytes, where: str) -> tuple[str, list, list[str], int]:
         if tok[0] == "format":
             fmt = tok[1]
         elif tok[0] in ("comment", "obj_info"):
-            comments.append(raw.strip()[len(tok[0]):].strip())
+            comments.append(raw.strip()[len(tok[0]) :].strip())
         elif tok[0] == "element":
             elements.append((tok[1], int(tok[2]), []))
         elif tok[0] == "property" and elements:
@@ -164,8 +178,10 @@ def _ply_binary_element(buf, pos, count, props, endian, where, name):
     rows = np.frombuffer(buf, dt, count, pos)
     for pname, _, ctype in props:
         if ctype is not None and count and np.any(rows[pname + "#n"] != rows[pname + "#n"][0]):
-            raise MeshError(where, f"element '{name}' has lists of different lengths in '{pname}' "
-                            "(only triangle faces are supported)")
+            raise MeshError(
+                where,
+                f"element '{name}' has lists of different lengths in '{pname}' (only triangle faces are supported)",
+            )
     return {k: rows[k] for k in rows.dtype.names}, pos + need
 
 
@@ -246,8 +262,9 @@ def _read_ply(path: Path, where: str) -> Mesh:
             raise MeshError(where, "PLY face element has no vertex_indices list")
         idx = np.asarray(fel[key]).reshape(len(fel[key]), -1) if len(fel[key]) else np.zeros((0, 3), np.int64)
         if len(idx) and (idx.shape[1] != 3 or np.any(np.asarray(fel[key + "#n"]) != 3)):
-            raise MeshError(where, f"faces with {int(np.asarray(fel[key + '#n']).max())} corners: "
-                            "only triangle faces are supported")
+            raise MeshError(
+                where, f"faces with {int(np.asarray(fel[key + '#n']).max())} corners: only triangle faces are supported"
+            )
         faces = idx.astype(np.int64)
         if "texcoord" in fnames and len(faces):
             face_uv = np.asarray(fel["texcoord"], dtype=np.float64).reshape(len(faces), -1)
@@ -426,8 +443,11 @@ def validate_mesh(mesh: Mesh, where: str = "", check_units: bool = True) -> None
     if degenerate.mean() > 0.5:
         raise MeshError(where, f"{int(degenerate.sum())} of {len(f)} faces have zero area (degenerate mesh)")
     if check_units and mesh.diameter < 1.0:
-        raise MeshError(where, f"diameter is {mesh.diameter:.4g}: the model looks like it is in metres, "
-                        "models must be in millimetres (pass --scale 1000)")
+        raise MeshError(
+            where,
+            f"diameter is {mesh.diameter:.4g}: the model looks like it is in metres, "
+            "models must be in millimetres (pass --scale 1000)",
+        )
 
 
 def load_mesh(path: str | os.PathLike, scale: float | None = None, allow_metres: bool = False) -> Mesh:
@@ -470,6 +490,7 @@ def load_mesh(path: str | os.PathLike, scale: float | None = None, allow_metres:
 
 
 # ---------------------------------------------------------------------------------------------- saving
+
 
 def save_ply(mesh: Mesh, path: str | os.PathLike) -> None:
     """Write `mesh` as a binary little-endian BOP-style PLY (x y z nx ny nz [red green blue]

@@ -1,6 +1,7 @@
 """RUN/metrics.csv and RUN/val.csv of `scflow train`, the pretraining log of `scflow pretrain-flow`: one
 CSV writer that survives resumes (rows past the checkpoint's step are dropped) and averages a window of steps
 into each row, plus TensorBoard when installed."""
+
 from __future__ import annotations
 
 import csv
@@ -17,8 +18,14 @@ class MetricsLog:
     `tensorboard` and it is installed. On resume, rows past the checkpoint's step are dropped so the file
     reads as one uninterrupted run. RUN/val.csv uses it with VAL_FIELDS and no TensorBoard."""
 
-    def __init__(self, path: Path, start_step: int, lead: list[str] = METRIC_FIELDS, fixed: bool = False,
-                 tensorboard: bool = True):
+    def __init__(
+        self,
+        path: Path,
+        start_step: int,
+        lead: list[str] = METRIC_FIELDS,
+        fixed: bool = False,
+        tensorboard: bool = True,
+    ):
         from scflow.io_utils import atomic_path
 
         self.path, self.fields, rows = path, None, []

@@ -10,6 +10,7 @@ Symmetry specs (one per object symmetry, in the centred model frame):
   "ID:discrete:a,b,...,p"          one 4x4 row-major transform (16 numbers, t in mm)
   "ID:discrete:z180[,x180,...]"    rotations AXIS+DEGREES; the whole group they generate is stored
 """
+
 from __future__ import annotations
 
 import math
@@ -78,8 +79,9 @@ def _group_closure(gens: list[np.ndarray], where: str, limit: int = 120) -> list
                     elems.append(c)
                     nxt.append(c)
                     if len(elems) > limit:
-                        raise InputError(where, f"the rotations generate more than {limit} symmetries "
-                                         "(angles must divide 360)")
+                        raise InputError(
+                            where, f"the rotations generate more than {limit} symmetries (angles must divide 360)"
+                        )
         frontier = nxt
     return [np.round(e, 12) for e in elems[1:]]
 
@@ -108,9 +110,15 @@ def parse_symmetry(spec: str) -> tuple[int, SymmetrySpec]:
         if len(toks) == 16 and all(_is_number(t) for t in toks):
             M = np.array([float(t) for t in toks]).reshape(4, 4)
             R = M[:3, :3]
-            if (not np.all(np.isfinite(M)) or np.abs(R @ R.T - np.eye(3)).max() > 1e-3
-                    or abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9):
-                raise InputError(where, "the 16 numbers are not a rigid transform (R orthonormal, det +1, last row 0 0 0 1)")
+            if (
+                not np.all(np.isfinite(M))
+                or np.abs(R @ R.T - np.eye(3)).max() > 1e-3
+                or abs(np.linalg.det(R) - 1) > 1e-3
+                or np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9
+            ):
+                raise InputError(
+                    where, "the 16 numbers are not a rigid transform (R orthonormal, det +1, last row 0 0 0 1)"
+                )
             out.discrete.append(M)
         else:
             gens = []
@@ -232,8 +240,10 @@ def _per_mesh(values, paths: Sequence[Path], flag: str) -> tuple[list[float | No
         where = f"{flag} {spec}"
         if name is None:
             if default is not None:
-                raise InputError(where, f"two values for all meshes ({default:g} and {v:g}); name the mesh of "
-                                 "one of them as NAME=FACTOR")
+                raise InputError(
+                    where,
+                    f"two values for all meshes ({default:g} and {v:g}); name the mesh of one of them as NAME=FACTOR",
+                )
             default = v
             continue
         hits = [i for i, p in enumerate(paths) if name == str(p)]
@@ -242,8 +252,11 @@ def _per_mesh(values, paths: Sequence[Path], flag: str) -> tuple[list[float | No
         if not hits:
             raise InputError(where, f"'{name}' is none of the meshes given ({', '.join(p.name for p in paths)})")
         if len(hits) > 1:
-            raise InputError(where, f"'{name}' matches {len(hits)} meshes ({', '.join(str(paths[i]) for i in hits)}); "
-                             "name one by its path as typed")
+            raise InputError(
+                where,
+                f"'{name}' matches {len(hits)} meshes ({', '.join(str(paths[i]) for i in hits)}); "
+                "name one by its path as typed",
+            )
         i = hits[0]
         if i in named:
             raise InputError(where, f"{paths[i]} is given two values ({named[i]} and {spec})")
@@ -270,8 +283,9 @@ def scale_guesses(raw_diameter: float, scale: float = 1.0) -> list[tuple[float, 
     return out
 
 
-def plausibility_problem(raw_diameter: float, scale: float, from_diameter: bool, key: str | None,
-                         short: bool = False) -> str | None:
+def plausibility_problem(
+    raw_diameter: float, scale: float, from_diameter: bool, key: str | None, short: bool = False
+) -> str | None:
     """None when the imported diameter raw_diameter*scale (mm) is in PLAUSIBLE_DIAMETER_MM, else the
     problem and a hint: the --scale values (for `key`, the mesh's NAME, or None for a bare --scale)
     that would make it plausible in common units (`short`: the diameter and the best guess only)."""
@@ -283,8 +297,10 @@ def plausibility_problem(raw_diameter: float, scale: float, from_diameter: bool,
     if from_diameter:
         if short:
             return f"--diameter {d:g} mm"
-        return (f"--diameter {d:g} mm is {what} for a tabletop object (plausible: {lo:g}-{hi:,.0f} mm); "
-                "pass --force if it is right")
+        return (
+            f"--diameter {d:g} mm is {what} for a tabletop object (plausible: {lo:g}-{hi:,.0f} mm); "
+            "pass --force if it is right"
+        )
     opt = f"--scale {key}=" if key else "--scale "
     guesses = scale_guesses(raw_diameter, scale)
 
@@ -294,22 +310,29 @@ def plausibility_problem(raw_diameter: float, scale: float, from_diameter: bool,
     if short:
         return f"{_mm(d)} mm" + (f", {one(*guesses[0])}" if guesses else "")
     if guesses and guesses[0][1]:
-        hint = "looks like " + " or ".join(f"{lab}: {opt}{s:g} ({_mm(raw_diameter * s)} mm)"
-                                           for s, lab in guesses[:2])
+        hint = "looks like " + " or ".join(f"{lab}: {opt}{s:g} ({_mm(raw_diameter * s)} mm)" for s, lab in guesses[:2])
     else:
         hint = one(*guesses[0]) if guesses else "check its units"
     name = f" {key}=MM" if key else " MM"
-    return (f"diameter {_mm(d)} mm is {what} for a tabletop object (plausible: {lo:g}-{hi:,.0f} mm); {hint}; "
-            f"or give its real size with --diameter{name}, or --force to keep it")
+    return (
+        f"diameter {_mm(d)} mm is {what} for a tabletop object (plausible: {lo:g}-{hi:,.0f} mm); {hint}; "
+        f"or give its real size with --diameter{name}, or --force to keep it"
+    )
 
 
 def _mm(d: float) -> str:
     return f"{d:,.0f}" if d >= 1000 else f"{d:.4g}"
 
 
-def import_models(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike,
-                  ids: Sequence[int] | None = None, scale=None, diameter=None,
-                  symmetries: Iterable[str] | dict | None = None, force: bool = False) -> list[ImportedModel]:
+def import_models(
+    paths: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    ids: Sequence[int] | None = None,
+    scale=None,
+    diameter=None,
+    symmetries: Iterable[str] | dict | None = None,
+    force: bool = False,
+) -> list[ImportedModel]:
     """Convert meshes to BOP models in `out_dir` (merged into an existing models_info.json).
 
     scale / diameter: per mesh (see `per_mesh_values`): a number for every mesh, or specs such as
@@ -358,8 +381,15 @@ def import_models(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike
         if s != 1.0:
             m = Mesh(m.vertices * np.float32(s), m.faces, m.normals, m.colors, m.uv, m.texture, m.name)
         centre = (m.vertices.astype(np.float64).min(0) + m.vertices.astype(np.float64).max(0)) / 2
-        m = Mesh((m.vertices.astype(np.float64) - centre).astype(np.float32), m.faces, m.normals, m.colors,
-                 m.uv, m.texture, m.name)
+        m = Mesh(
+            (m.vertices.astype(np.float64) - centre).astype(np.float32),
+            m.faces,
+            m.normals,
+            m.colors,
+            m.uv,
+            m.texture,
+            m.name,
+        )
         key = _mesh_key(paths, i) if len(paths) > 1 else None
         prob = plausibility_problem(raw, s, diams[i] is not None, key)
         if prob is not None:
@@ -367,8 +397,9 @@ def import_models(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike
         meshes.append((p, m, s, f"{p}: {prob}" if prob else None))
     if problems and not force:
         where, prob, _ = problems[0]
-        more = f" (also implausible: {'; '.join(f'{w} {sh}' for w, _, sh in problems[1:])})" \
-            if len(problems) > 1 else ""
+        more = (
+            f" (also implausible: {'; '.join(f'{w} {sh}' for w, _, sh in problems[1:])})" if len(problems) > 1 else ""
+        )
         raise MeshError(where, prob + more)
 
     records = []
@@ -380,8 +411,10 @@ def import_models(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike
         infos[oid] = info
         resid = symmetry_residual(m, spec) if (spec.discrete or spec.continuous) else None
         if warn is not None:
-            warn = f"warning: {p}: diameter {_mm(info.diameter)} mm is outside the plausible " \
-                   f"{PLAUSIBLE_DIAMETER_MM[0]:g}-{PLAUSIBLE_DIAMETER_MM[1]:,.0f} mm; kept as it is (--force)"
+            warn = (
+                f"warning: {p}: diameter {_mm(info.diameter)} mm is outside the plausible "
+                f"{PLAUSIBLE_DIAMETER_MM[0]:g}-{PLAUSIBLE_DIAMETER_MM[1]:,.0f} mm; kept as it is (--force)"
+            )
         records.append(ImportedModel(oid, str(p), dst, info, float(s), resid, warn))
     save_models_info(info_path, infos)
     return records

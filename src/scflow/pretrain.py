@@ -12,6 +12,7 @@ checkpoint without objects: `scflow train --init-from RUN/last` starts a shape-l
 the same preset from it (train.init_weights_from skips the missing pose head). See docs/method.md,
 "Where scflow differs from the paper" (no RAFT initialisation).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,9 +24,7 @@ from pathlib import Path
 import torch
 
 from scflow.errors import InputError, TrainingError
-from scflow.flow_pairs import (PairDataset, PairParams, Sprites, heldout_batches, homography_flow,  # noqa: F401
-                               make_pair, pair_rng, random_homography, render_sprites, sample_bilinear,
-                               translation)
+from scflow.flow_pairs import PairDataset, PairParams, heldout_batches
 
 
 # ------------------------------------------------------------------------------------------ the network
@@ -35,8 +34,12 @@ def flow_inputs(real: torch.Tensor, crop_size: int) -> tuple[torch.Tensor, torch
     the pose-induced flow is zero and the free lookup follows the network's own flow only (RAFT)."""
     B, S, dev = real.shape[0], int(crop_size), real.device
     K = torch.tensor([[float(S), 0.0, (S - 1) / 2], [0.0, float(S), (S - 1) / 2], [0.0, 0.0, 1.0]], device=dev)
-    return (real.new_zeros(B, S, S), K.expand(B, 3, 3), torch.eye(4, device=dev).expand(B, 4, 4),
-            torch.zeros(B, dtype=torch.long, device=dev))
+    return (
+        real.new_zeros(B, S, S),
+        K.expand(B, 3, 3),
+        torch.eye(4, device=dev).expand(B, 4, 4),
+        torch.zeros(B, dtype=torch.long, device=dev),
+    )
 
 
 def run_flow(model, real: torch.Tensor, render: torch.Tensor) -> list[torch.Tensor]:
@@ -46,8 +49,9 @@ def run_flow(model, real: torch.Tensor, render: torch.Tensor) -> list[torch.Tens
     return model(real, render, depth0, K, T0, idx, run_pnp=False)["flows"]
 
 
-def sequence_flow_loss(flows: list[torch.Tensor], flow_gt: torch.Tensor, valid: torch.Tensor,
-                       gamma: float) -> torch.Tensor:
+def sequence_flow_loss(
+    flows: list[torch.Tensor], flow_gt: torch.Tensor, valid: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """sum_k gamma^(N-k) flow_loss(flow_k) (losses.flow_loss: L1 over valid pixels) -> scalar."""
     from scflow.losses import flow_loss, sequence_weights
 
@@ -76,8 +80,19 @@ def evaluate_flow(model, batches: list[dict], device="cpu") -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------------------ the loop
-PRETRAIN_FIELDS = ["step", "loss", "epe", "epe0", "lr", "steps_per_s", "pairs_per_s", "elapsed_s", "cpu_s",
-                   "val_epe", "val_epe0"]
+PRETRAIN_FIELDS = [
+    "step",
+    "loss",
+    "epe",
+    "epe0",
+    "lr",
+    "steps_per_s",
+    "pairs_per_s",
+    "elapsed_s",
+    "cpu_s",
+    "val_epe",
+    "val_epe0",
+]
 KIND = "flow-pretraining"
 # Peak learning rates that differ from the preset's (RAFT's FlyingChairs 4e-4). The tiny network learns
 # flow from scratch only with a large one: on pure translations (batch 8, constant lr) 200 steps at 1e-3
@@ -96,17 +111,17 @@ class PretrainOptions:
     lr: float | None = None
     resume: bool = False
     seed: int | None = None
-    backgrounds: str | None = None        # folder of background images (default: procedural textures)
-    objects_from: str | None = None       # BOP models folder whose meshes appear as foreground layers
+    backgrounds: str | None = None  # folder of background images (default: procedural textures)
+    objects_from: str | None = None  # BOP models folder whose meshes appear as foreground layers
     renderer: str = "auto"
     workers: int = 0
     device: str = "cpu"
     checkpoint_minutes: float = 5.0
     checkpoint_every: int | None = None
     log_every: int | None = None
-    val_every: int = 500                  # held-out EPE every N steps and at the end (a metrics row each)
-    val_n: int = 64                       # held-out pairs (0: none)
-    stop_after: int | None = None         # leave after this many steps of the schedule (tests, time slots)
+    val_every: int = 500  # held-out EPE every N steps and at the end (a metrics row each)
+    val_n: int = 64  # held-out pairs (0: none)
+    stop_after: int | None = None  # leave after this many steps of the schedule (tests, time slots)
     progress: bool = True
     params: PairParams | None = None
 
@@ -114,7 +129,7 @@ class PretrainOptions:
 @dataclass
 class PretrainResult:
     step: int
-    last_loss: float                      # nan when no step ran (a finished run resumed)
+    last_loss: float  # nan when no step ran (a finished run resumed)
     checkpoint: Path
     metrics: Path
     seconds: float
@@ -145,13 +160,25 @@ def _configs(opts: PretrainOptions, doc: dict | None):
     if doc is None:
         mcfg, tc = get_preset(opts.config, lookup="free", pose="pnp")
         tc = dataclasses.replace(tc, lr=PRETRAIN_LR.get(opts.config, tc.lr))
-        upd = {k: v for k, v in (("steps", opts.steps), ("batch_size", opts.batch_size), ("seed", opts.seed),
-                                 ("lr", opts.lr), ("log_every", opts.log_every),
-                                 ("ckpt_every", opts.checkpoint_every)) if v is not None}
+        upd = {
+            k: v
+            for k, v in (
+                ("steps", opts.steps),
+                ("batch_size", opts.batch_size),
+                ("seed", opts.seed),
+                ("lr", opts.lr),
+                ("log_every", opts.log_every),
+                ("ckpt_every", opts.checkpoint_every),
+            )
+            if v is not None
+        }
         tc = dataclasses.replace(tc, num_workers=opts.workers, **upd)
-        data = {"kind": KIND, "pairs": dataclasses.asdict(opts.params or PairParams()),
-                "backgrounds": None if opts.backgrounds is None else str(Path(opts.backgrounds).resolve()),
-                "objects_from": None if opts.objects_from is None else str(Path(opts.objects_from).resolve())}
+        data = {
+            "kind": KIND,
+            "pairs": dataclasses.asdict(opts.params or PairParams()),
+            "backgrounds": None if opts.backgrounds is None else str(Path(opts.backgrounds).resolve()),
+            "objects_from": None if opts.objects_from is None else str(Path(opts.objects_from).resolve()),
+        }
         return mcfg, tc, data
     where = str(Path(opts.out) / "last.json")
     extra = doc.get("extra") or {}
@@ -159,26 +186,35 @@ def _configs(opts: PretrainOptions, doc: dict | None):
         raise InputError(where, "is not a flow-pretraining checkpoint (written by scflow train?)")
     saved = doc["model_config"]
     if saved.get("name") != opts.config:
-        raise InputError("--config", f"the checkpoint was pretrained with the {saved.get('name')!r} preset, "
-                                     f"got {opts.config!r}; resume with --config {saved.get('name')}")
+        raise InputError(
+            "--config",
+            f"the checkpoint was pretrained with the {saved.get('name')!r} preset, "
+            f"got {opts.config!r}; resume with --config {saved.get('name')}",
+        )
     mcfg, _ = config_from_dict({"model": saved}, where=f"{where} model_config")
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     tc = TrainConfig(**{k: v for k, v in (doc.get("train_config") or {}).items() if k in known})
     for name, key in (("steps", "steps"), ("batch_size", "batch_size"), ("seed", "seed"), ("lr", "lr")):
         v = getattr(opts, name)
         if v is not None and v != getattr(tc, key):
-            raise InputError(f"--{name.replace('_', '-')}", f"the checkpoint was pretrained with {key}="
-                                                            f"{getattr(tc, key)}, got {v}; resume with the same value")
+            raise InputError(
+                f"--{name.replace('_', '-')}",
+                f"the checkpoint was pretrained with {key}={getattr(tc, key)}, got {v}; resume with the same value",
+            )
     data = {k: extra.get(k) for k in ("kind", "pairs", "backgrounds", "objects_from")}
     if opts.params is not None and _as_json(dataclasses.asdict(opts.params)) != _as_json(data["pairs"]):
-        raise InputError("PretrainOptions.params", "differ from the checkpoint's pair settings; resume with "
-                                                   "the same (or none) or start a new --out")
+        raise InputError(
+            "PretrainOptions.params",
+            "differ from the checkpoint's pair settings; resume with the same (or none) or start a new --out",
+        )
     for name in ("backgrounds", "objects_from"):
         v = getattr(opts, name)
         if v is not None and str(Path(v).resolve()) != data[name]:
             was = data[name] or f"no --{name.replace('_', '-')}"
-            raise InputError(f"--{name.replace('_', '-')}", f"the checkpoint was pretrained with {was}, got {v}; "
-                                                            f"resume with the same folder or start a new --out")
+            raise InputError(
+                f"--{name.replace('_', '-')}",
+                f"the checkpoint was pretrained with {was}, got {v}; resume with the same folder or start a new --out",
+            )
     keep = {"num_workers": opts.workers}
     if opts.checkpoint_every is not None:
         keep["ckpt_every"] = opts.checkpoint_every
@@ -207,8 +243,9 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
     doc = ckpt.read_checkpoint_json(stem)[1] if has_ckpt else None
     mcfg, tc, data = _configs(opts, doc)
     params = PairParams(**data["pairs"])
-    dataset = PairDataset(mcfg.crop_size, tc.seed, params, data["backgrounds"], data["objects_from"],
-                          renderer=opts.renderer)
+    dataset = PairDataset(
+        mcfg.crop_size, tc.seed, params, data["backgrounds"], data["objects_from"], renderer=opts.renderer
+    )
 
     torch.manual_seed(tc.seed)  # the initial weights are a function of the seed
     model = SCFlow(mcfg).to(device)
@@ -225,8 +262,15 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
     it = iter(make_loader(dataset, tc.batch_size, start, end, opts.workers))
     val_batches = []
     if opts.val_n > 0:
-        held = PairDataset(mcfg.crop_size, tc.seed, params, data["backgrounds"], data["objects_from"],
-                           heldout=True, renderer=opts.renderer)
+        held = PairDataset(
+            mcfg.crop_size,
+            tc.seed,
+            params,
+            data["backgrounds"],
+            data["objects_from"],
+            heldout=True,
+            renderer=opts.renderer,
+        )
         val_batches = heldout_batches(held, opts.val_n, min(tc.batch_size, 16))
 
     meta = {"object_ids": [], "diameters": [], "symmetric": [], "train_config": dataclasses.asdict(tc)}
@@ -260,8 +304,10 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
             loss = sequence_flow_loss(flows, fgt, valid, tc.gamma)
             if not torch.isfinite(loss):
                 kept = f"{stem}.json (step {last_saved})" if last_saved is not None else "none written yet"
-                raise TrainingError(f"step {step}: flow loss is {float(loss.detach())}; pretraining stopped, "
-                                    f"last good checkpoint kept: {kept}")
+                raise TrainingError(
+                    f"step {step}: flow loss is {float(loss.detach())}; pretraining stopped, "
+                    f"last good checkpoint kept: {kept}"
+                )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
@@ -285,10 +331,15 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
             now = time.perf_counter()
             val_due = bool(val_batches) and (done % opts.val_every == 0 or done == end)
             if done % max(tc.log_every, 1) == 0 or done == end or val_due:
-                row = {"step": done, "loss": win["loss"] / n_win, "epe": win["e1"] / max(win["n"], 1),
-                       "epe0": win["e0"] / max(win["n"], 1), "lr": lr_used,
-                       "steps_per_s": n_win / max(now - t_win, 1e-9),
-                       "pairs_per_s": n_win * tc.batch_size / max(now - t_win, 1e-9)}
+                row = {
+                    "step": done,
+                    "loss": win["loss"] / n_win,
+                    "epe": win["e1"] / max(win["n"], 1),
+                    "epe0": win["e0"] / max(win["n"], 1),
+                    "lr": lr_used,
+                    "steps_per_s": n_win / max(now - t_win, 1e-9),
+                    "pairs_per_s": n_win * tc.batch_size / max(now - t_win, 1e-9),
+                }
                 if val_due:
                     c0 = cpu_seconds()
                     res = evaluate_flow(model, val_batches, device)
@@ -298,8 +349,7 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
                 row.update(elapsed_s=base_elapsed + time.perf_counter() - t_start, cpu_s=run_cpu())
                 log.write(row)
                 win, n_win, t_win = {"loss": 0.0, "e1": 0.0, "e0": 0.0, "n": 0}, 0, time.perf_counter()
-            if (ckpt_every and done % ckpt_every == 0) or now - t_ckpt > 60.0 * opts.checkpoint_minutes \
-                    or done == end:
+            if (ckpt_every and done % ckpt_every == 0) or now - t_ckpt > 60.0 * opts.checkpoint_minutes or done == end:
                 save(done)
                 last_saved, t_ckpt = done, time.perf_counter()
     except KeyboardInterrupt:
@@ -310,8 +360,9 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
         bar.close()
         log.close()
         del it
-    return PretrainResult(end, loss_v, Path(f"{stem}.json"), out_dir / "metrics.csv",
-                          time.perf_counter() - t_start, val)
+    return PretrainResult(
+        end, loss_v, Path(f"{stem}.json"), out_dir / "metrics.csv", time.perf_counter() - t_start, val
+    )
 
 
 def _metrics_log(path: Path, start: int):

@@ -5,6 +5,7 @@ off as a detector's poses are (the paper's tables refine PoseCNN); `paper` uses 
 N(0, 15 deg) / 15 / 15 / 50 mm (a robustness test). Training validation (`validate.py`), `scflow demo`,
 `scflow perturb` and the benchmarks all draw their initial poses from here, so their numbers compare.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -38,8 +39,12 @@ def perturbed_initial_poses(split, protocol: str = "detector", seed: int = 0, mo
         for im in split.image_ids(s):
             for g in split.gt(s, im):
                 rows.append((s, im, int(g.obj_id)))
-                Ts.append(make_pose(torch.as_tensor(g.R, dtype=torch.float64)[None],
-                                    torch.as_tensor(g.t, dtype=torch.float64).reshape(1, 3))[0])
+                Ts.append(
+                    make_pose(
+                        torch.as_tensor(g.R, dtype=torch.float64)[None],
+                        torch.as_tensor(g.t, dtype=torch.float64).reshape(1, 3),
+                    )[0]
+                )
     if not rows:
         return []
     T = torch.stack(Ts)
@@ -55,5 +60,7 @@ def perturbed_initial_poses(split, protocol: str = "detector", seed: int = 0, mo
         diam = torch.tensor([float(models_info[o].diameter) for _, _, o in rows], dtype=torch.float64)
     g = torch.Generator().manual_seed(int(seed))
     T0 = perturb_pose(T, rot_std_deg=rot, xy_std=xy, z_std=z, generator=g, points=points, diameter=diam).numpy()
-    return [PoseEstimate(s, im, o, 1.0, T0[i, :3, :3].copy(), T0[i, :3, 3].copy(), -1.0)
-            for i, (s, im, o) in enumerate(rows)]
+    return [
+        PoseEstimate(s, im, o, 1.0, T0[i, :3, :3].copy(), T0[i, :3, 3].copy(), -1.0)
+        for i, (s, im, o) in enumerate(rows)
+    ]

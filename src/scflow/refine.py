@@ -6,6 +6,7 @@ in chunks: crop 1.1x around the projected model points, render every instance of
 call at crop size with the crop K, run the network, and repeat `cycles` times from the refined pose.
 `refine_estimates` does the same for BOP19 `PoseEstimate` rows of a BOP split (the `scflow refine` command).
 """
+
 from __future__ import annotations
 
 import os
@@ -53,8 +54,14 @@ class RefineResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def instance_problems(points: Tensor, T: Tensor, K: Tensor, hw: Tensor,
-                      min_area: float = MIN_VISIBLE_AREA_PX, min_depth: float = MIN_DEPTH_MM) -> list[str | None]:
+def instance_problems(
+    points: Tensor,
+    T: Tensor,
+    K: Tensor,
+    hw: Tensor,
+    min_area: float = MIN_VISIBLE_AREA_PX,
+    min_depth: float = MIN_DEPTH_MM,
+) -> list[str | None]:
     """Why each instance cannot be refined, or None: points (N,P,3) model mm, T (N,4,4), K (N,3,3),
     hw (N,2) image (H, W). Checks, in order: non-finite pose or K, a model point behind (or within
     `min_depth` of) the camera plane, a projected box outside the image, and fewer than `min_area` pixels
@@ -82,9 +89,11 @@ def instance_problems(points: Tensor, T: Tensor, K: Tensor, hw: Tensor,
         elif float(zmin[i]) < min_depth:
             out.append(f"behind the camera (nearest model point at z = {float(zmin[i]):.1f} mm)")
         elif float(x1[i]) <= float(x0[i]) or float(y1[i]) <= float(y0[i]):
-            out.append(f"projects outside the {int(W[i])}x{int(H[i])} image "
-                       f"(box u {float(u[i].min()):.0f}..{float(u[i].max()):.0f}, "
-                       f"v {float(v[i].min()):.0f}..{float(v[i].max()):.0f})")
+            out.append(
+                f"projects outside the {int(W[i])}x{int(H[i])} image "
+                f"(box u {float(u[i].min()):.0f}..{float(u[i].max()):.0f}, "
+                f"v {float(v[i].min()):.0f}..{float(v[i].max()):.0f})"
+            )
         elif float(area[i]) < min_area:
             out.append(f"covers only {float(area[i]):.0f} px of the image (< {min_area:.0f})")
         else:
@@ -102,12 +111,13 @@ def chunk_size(batch_size: int, crop_size: int, memory_budget_mb: float | None =
     if memory_budget_mb is None:
         return batch_size
     n8 = (crop_size / 8) ** 2
-    per_instance = 4 * n8 * n8 * 4 / 3 + 2048 * crop_size ** 2
-    return max(1, min(batch_size, int(memory_budget_mb * 2 ** 20 // per_instance)))
+    per_instance = 4 * n8 * n8 * 4 / 3 + 2048 * crop_size**2
+    return max(1, min(batch_size, int(memory_budget_mb * 2**20 // per_instance)))
 
 
-def flow_confidence(flow: Tensor, mask: Tensor | None, depth0: Tensor, K: Tensor, T0: Tensor,
-                    T: Tensor, tau_px: float = 2.0) -> Tensor:
+def flow_confidence(
+    flow: Tensor, mask: Tensor | None, depth0: Tensor, K: Tensor, T0: Tensor, T: Tensor, tau_px: float = 2.0
+) -> Tensor:
     """Confidence (B,) in [0,1] of a refined pose from the last network outputs of a cycle.
 
     flow (B,2,S,S): the network's final flow from the render at T0 to the real crop; mask (B,1,S,S) its
@@ -169,11 +179,25 @@ class Refiner:
     compiling fails the Refiner warns once and stays eager.
     """
 
-    def __init__(self, model, model_cfg, meta, meshes: Mapping | str | os.PathLike, device="auto",
-                 renderer=None, iters: int | None = None, cycles: int = 1, batch_size: int = 16,
-                 memory_budget_mb: float | None = None, crop_scale: float = 1.1, n_points: int = 1000,
-                 name: str = "checkpoint", precision: str = "fp32", channels_last: bool = False,
-                 compile: bool = False):
+    def __init__(
+        self,
+        model,
+        model_cfg,
+        meta,
+        meshes: Mapping | str | os.PathLike,
+        device="auto",
+        renderer=None,
+        iters: int | None = None,
+        cycles: int = 1,
+        batch_size: int = 16,
+        memory_budget_mb: float | None = None,
+        crop_scale: float = 1.1,
+        n_points: int = 1000,
+        name: str = "checkpoint",
+        precision: str = "fp32",
+        channels_last: bool = False,
+        compile: bool = False,
+    ):
         self.device = resolve_device(device)
         self.precision = check_precision(precision, self.device)
         self.channels_last = bool(channels_last)
@@ -260,10 +284,13 @@ class Refiner:
         known = set(self.object_ids)
         novel = [o for o in ids if o not in known]
         if novel and not self.novel_objects:
-            raise CheckpointError(self.name, f"not trained on object(s) {novel} (trained on {sorted(known)}); "
-                                  "it is a per-class checkpoint (one pose head per trained object), which "
-                                  "cannot refine other objects: use a checkpoint trained on them, or a "
-                                  "class-agnostic one (such as the shipped demo refiner), which accepts any id")
+            raise CheckpointError(
+                self.name,
+                f"not trained on object(s) {novel} (trained on {sorted(known)}); "
+                "it is a per-class checkpoint (one pose head per trained object), which "
+                "cannot refine other objects: use a checkpoint trained on them, or a "
+                "class-agnostic one (such as the shipped demo refiner), which accepts any id",
+            )
         recorded = self.trained_diameters()
         for o in ids:
             if o in self._diameter_checked or o not in recorded:
@@ -271,12 +298,16 @@ class Refiner:
             self._diameter_checked.add(o)
             d_ckpt, d_mesh = recorded[o], float(self.mesh(o).diameter)
             if d_ckpt > 0 and abs(d_mesh - d_ckpt) > DIAMETER_TOLERANCE * d_ckpt:
-                then = ("as a class-agnostic checkpoint it still refines it, as a novel object"
-                        if self.class_agnostic else
-                        "its per-class pose head for this id learned that other object, so expect poor poses")
-                msg = (f"warning: obj {o}: the mesh given has diameter {d_mesh:.1f} mm but checkpoint {self.name} "
-                       f"was trained on an obj {o} of diameter {d_ckpt:.1f} mm "
-                       f"({100 * (d_mesh / d_ckpt - 1):+.0f}%): probably another object with the same id; {then}")
+                then = (
+                    "as a class-agnostic checkpoint it still refines it, as a novel object"
+                    if self.class_agnostic
+                    else "its per-class pose head for this id learned that other object, so expect poor poses"
+                )
+                msg = (
+                    f"warning: obj {o}: the mesh given has diameter {d_mesh:.1f} mm but checkpoint {self.name} "
+                    f"was trained on an obj {o} of diameter {d_ckpt:.1f} mm "
+                    f"({100 * (d_mesh / d_ckpt - 1):+.0f}%): probably another object with the same id; {then}"
+                )
                 if warn is None:
                     import warnings
 
@@ -328,8 +359,16 @@ class Refiner:
             self._registered.add(o)
 
     # ------------------------------------------------------------------------------------ refinement
-    def refine(self, images, K, obj_ids: Sequence[int], poses, image_index: Sequence[int] | None = None,
-               iters: int | None = None, cycles: int | None = None) -> RefineResult:
+    def refine(
+        self,
+        images,
+        K,
+        obj_ids: Sequence[int],
+        poses,
+        image_index: Sequence[int] | None = None,
+        iters: int | None = None,
+        cycles: int | None = None,
+    ) -> RefineResult:
         """Refine N instances.
 
         images: one image or a list of I images ((H,W,3) uint8 numpy or (3,H,W) float tensors in [0,1],
@@ -375,7 +414,7 @@ class Refiner:
         dev_imgs: dict[int, Tensor] = {}
         pos, size = 0, self.batch_size
         while pos < len(todo):
-            sel = todo[pos:pos + size]
+            sel = todo[pos : pos + size]
             t0 = time.perf_counter()
             try:
                 res = self._refine_chunk(sel, imgs, dev_imgs, Ki, idx, obj_ids, T_in, pts, iters, cycles, timings)
@@ -456,6 +495,7 @@ class Refiner:
 
     def _network(self, real, rgb, depth, K, T, oidx, iters):
         """The model call; a compiled update block that cannot be built here falls back to eager once."""
+
         def call():
             with torch.inference_mode(), autocast(real.device, self.precision):
                 return self.model(real, rgb, depth, K, T, oidx, iters=iters, return_flows="last")
@@ -470,8 +510,11 @@ class Refiner:
             import warnings
 
             first = (str(err).splitlines() or [""])[0][:160]
-            warnings.warn(f"torch.compile is not usable here ({type(err).__name__}: {first}); refining eagerly",
-                          RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"torch.compile is not usable here ({type(err).__name__}: {first}); refining eagerly",
+                RuntimeWarning,
+                stacklevel=3,
+            )
             del self.model.update.forward  # back to the class's eager forward
             self._compiled = False
             return call()
@@ -497,9 +540,17 @@ def _is_single_image(images) -> bool:
 
 # ---------------------------------------------------------------------------------------- BOP pipeline
 
-def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = True,
-                     warn: Callable[[str], None] | None = None, images_per_call: int | None = None,
-                     where: str = "init", keep_iterations: bool = False):
+
+def refine_estimates(
+    refiner: Refiner,
+    split,
+    estimates: list,
+    progress: bool = True,
+    warn: Callable[[str], None] | None = None,
+    images_per_call: int | None = None,
+    where: str = "init",
+    keep_iterations: bool = False,
+):
     """Refine BOP19 `PoseEstimate` rows of a `BopSplit` (only rgb/ and scene_camera.json are read).
 
     Rows are grouped by image and several images are refined in one `Refiner.refine` call (up to about
@@ -525,8 +576,7 @@ def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = 
     known = {s: set(split.image_ids(s)) for s in sorted({k[0] for k in keys}) if s in scenes}
     for s, im in keys:
         if im not in known.get(s, ()):
-            raise InputError(f"{where}: row {by_image[(s, im)][0] + 1}",
-                             f"scene {s} image {im} is not in the split")
+            raise InputError(f"{where}: row {by_image[(s, im)][0] + 1}", f"scene {s} image {im} is not in the split")
     out = list(estimates)
     image_time: dict[tuple[int, int], float] = {}
     n_pass, stage = 0, {"setup": 0.0, "check": 0.0, "crop": 0.0, "render": 0.0, "network": 0.0}
@@ -564,8 +614,10 @@ def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = 
                 if res.reasons[k] is not None:
                     n_pass += 1
                     e = estimates[r]
-                    warn(f"warning: {where}: row {r + 1} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}): "
-                         f"passed through unchanged: {res.reasons[k]}")
+                    warn(
+                        f"warning: {where}: row {r + 1} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}): "
+                        f"passed through unchanged: {res.reasons[k]}"
+                    )
                 else:
                     Tk = res.poses[k].numpy()
                     out[r] = replace(estimates[r], R=Tk[:3, :3].copy(), t=Tk[:3, 3].copy())
@@ -575,10 +627,16 @@ def refine_estimates(refiner: Refiner, split, estimates: list, progress: bool = 
     for key, idxs in by_image.items():
         for r in idxs:
             out[r] = replace(out[r], time=image_time.get(key, 0.0))
-    summary = {"instances": len(estimates), "images": len(by_image), "refined": len(estimates) - n_pass,
-               "passed_through": n_pass, "seconds": sum(image_time.values()), "stages_s": stage,
-               "ms_per_object": 1000.0 * sum(image_time.values()) / max(1, len(estimates) - n_pass),
-               "novel_objects": novel}
+    summary = {
+        "instances": len(estimates),
+        "images": len(by_image),
+        "refined": len(estimates) - n_pass,
+        "passed_through": n_pass,
+        "seconds": sum(image_time.values()),
+        "stages_s": stage,
+        "ms_per_object": 1000.0 * sum(image_time.values()) / max(1, len(estimates) - n_pass),
+        "novel_objects": novel,
+    }
     if keep_iterations:
         summary["iter_poses"], summary["confidence"] = iter_poses, confidence
     return out, summary

@@ -8,6 +8,7 @@ CPU time, and SIGTERM. One spelling everywhere:
 
 Errors name the parameter ("device", "precision"), which is also the command-line flag without its dashes.
 """
+
 from __future__ import annotations
 
 import os
@@ -89,8 +90,11 @@ def cpu_seconds() -> float:
     """CPU time of this process (all threads: torch, llvmpipe) plus its DataLoader workers, live or ended."""
     import resource
 
-    total = time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime + \
-        resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
+    total = (
+        time.process_time()
+        + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+        + resource.getrusage(resource.RUSAGE_CHILDREN).ru_stime
+    )
     try:
         import multiprocessing
 
@@ -133,7 +137,7 @@ def sigterm_raises():
 
 # ------------------------------------------------------------------------------------------ threads
 def auto_threads(cores: int | None = None, load: float | None = None) -> int:
-    """Torch threads for this process: the cores the 1-minute load average leaves free (at least 1).
+    """Torch threads for this process: the cores that other running work leaves free (at least 1).
 
     On a shared CPU the default (one thread per core) oversubscribes it, and OpenMP threads that wait for
     each other spin: `scflow refine` took 424-444 ms/object with default threads beside another job and
@@ -143,21 +147,25 @@ def auto_threads(cores: int | None = None, load: float | None = None) -> int:
     return max(1, min(cores, int(cores - load + 0.5)))
 
 
-def busy_cores() -> float:
-    """How many cores other work keeps busy now: the larger of the 1-minute load average and the processes
-    running at this instant besides this one (Linux /proc/stat; the load average alone lags a new job by a
-    minute)."""
+def busy_cores(samples: int = 5, interval_s: float = 0.01) -> float:
+    """How many cores other work keeps busy now: the median over a few samples of the processes running
+    besides this one (Linux /proc/stat; the 1-minute load average lags a job that starts or stops by a
+    minute either way), else the load average."""
+    counts = []
+    for k in range(samples):
+        try:
+            with open("/proc/stat") as f:
+                counts.append(next(int(line.split()[1]) for line in f if line.startswith("procs_running")) - 1)
+        except (OSError, StopIteration, ValueError, IndexError):
+            break
+        if k + 1 < samples:
+            time.sleep(interval_s)
+    if counts:
+        return float(sorted(counts)[len(counts) // 2])
     try:
-        load = os.getloadavg()[0]
+        return float(os.getloadavg()[0])
     except (AttributeError, OSError):
-        load = 0.0
-    try:
-        with open("/proc/stat") as f:
-            running = next(int(line.split()[1]) for line in f if line.startswith("procs_running"))
-        load = max(load, running - 1)
-    except (OSError, StopIteration, ValueError, IndexError):
-        pass
-    return float(load)
+        return 0.0
 
 
 def set_threads(threads: str | int = "auto") -> tuple[int, str]:

@@ -8,6 +8,7 @@ order, as a single unsharded run (given the initial CSV), and refuses shards tha
 Under torchrun (RANK/WORLD_SIZE in the environment) every rank runs the same command line, so shard i
 writes `OUT.shard-i-of-n.csv`; after a barrier rank 0 merges them into OUT.csv and removes them.
 """
+
 from __future__ import annotations
 
 import os
@@ -78,8 +79,7 @@ def shard_path(out: str | os.PathLike, spec: ShardSpec) -> Path:
     return out.with_name(f"{stem}.shard-{spec.index}-of-{spec.count}{suffix}")
 
 
-def merge_estimates(shards: Sequence[tuple[str, list]], init: list | None = None,
-                    init_where: str = "init") -> list:
+def merge_estimates(shards: Sequence[tuple[str, list]], init: list | None = None, init_where: str = "init") -> list:
     """Merge the rows of several shard CSVs -> one list.
 
     shards: (name, rows) per shard. An image (scene_id, im_id) found in two shards is an InputError
@@ -93,8 +93,9 @@ def merge_estimates(shards: Sequence[tuple[str, list]], init: list | None = None
         for e in rows:
             key = (int(e.scene_id), int(e.im_id))
             if owner.setdefault(key, pos) != pos:
-                raise InputError(name, f"scene {key[0]} image {key[1]} is also in {shards[owner[key]][0]}: "
-                                       "shards overlap")
+                raise InputError(
+                    name, f"scene {key[0]} image {key[1]} is also in {shards[owner[key]][0]}: shards overlap"
+                )
             rows_of.setdefault(key, []).append(e)
     if init is None:
         return [e for key in sorted(rows_of) for e in rows_of[key]]
@@ -106,20 +107,25 @@ def merge_estimates(shards: Sequence[tuple[str, list]], init: list | None = None
             raise InputError(f"{init_where}: row {r + 1}", f"scene {key[0]} image {key[1]} is in no shard")
         j = used[key]
         if j >= len(got) or int(got[j].obj_id) != int(e.obj_id):
-            raise InputError(shards[owner[key]][0], f"scene {key[0]} image {key[1]}: rows do not match "
-                             f"{init_where} (row {r + 1}, obj {e.obj_id}); was this shard cut from another CSV?")
+            raise InputError(
+                shards[owner[key]][0],
+                f"scene {key[0]} image {key[1]}: rows do not match "
+                f"{init_where} (row {r + 1}, obj {e.obj_id}); was this shard cut from another CSV?",
+            )
         out.append(got[j])
         used[key] = j + 1
     extra = [k for k, n in used.items() if n != len(rows_of[k])]
     if extra:
         k = extra[0]
-        raise InputError(shards[owner[k]][0],
-                         f"scene {k[0]} image {k[1]} has {len(rows_of[k])} rows, {init_where} has {used[k]}")
+        raise InputError(
+            shards[owner[k]][0], f"scene {k[0]} image {k[1]} has {len(rows_of[k])} rows, {init_where} has {used[k]}"
+        )
     return out
 
 
-def merge_shard_csvs(out: str | os.PathLike, shard_csvs: Sequence[str | os.PathLike],
-                     init_csv: str | os.PathLike | None = None) -> int:
+def merge_shard_csvs(
+    out: str | os.PathLike, shard_csvs: Sequence[str | os.PathLike], init_csv: str | os.PathLike | None = None
+) -> int:
     """Read the shard CSVs, merge them (see merge_estimates) and write `out` atomically; -> rows written."""
     from scflow.bop.results import read_results_csv, write_results_csv
 
@@ -168,14 +174,19 @@ def shard_warn(rows: Sequence[int], warn=None):
     import sys
 
     def emit(msg: str) -> None:
-        msg = re.sub(r"\brow (\d+)\b", lambda m: f"row {rows[int(m.group(1)) - 1] + 1}"
-                     if 0 < int(m.group(1)) <= len(rows) else m.group(0), msg, count=1)
+        msg = re.sub(
+            r"\brow (\d+)\b",
+            lambda m: f"row {rows[int(m.group(1)) - 1] + 1}" if 0 < int(m.group(1)) <= len(rows) else m.group(0),
+            msg,
+            count=1,
+        )
         if warn is not None:
             warn(msg)
         else:
             from tqdm import tqdm
 
             tqdm.write(msg, file=sys.stderr)
+
     return emit
 
 

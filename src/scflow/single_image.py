@@ -18,6 +18,7 @@ File formats (all poses model -> camera, OpenCV camera: x right, y down, z forwa
 `refine_image` is the library call; `make_refiner` builds the `Refiner` it uses (the objects get the
 internal ids `object_ids` picks); `overlay` draws the contours picture.
 """
+
 from __future__ import annotations
 
 import os
@@ -36,6 +37,7 @@ TWO_MAX_Z = 100.0  # m: a HappyPose translation this far means it was given in m
 
 # ----------------------------------------------------------------------------------------------- camera
 
+
 def _check_K(K, where: str) -> np.ndarray:
     """K must be 3x3 finite numbers [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (the rules of
     `bop.scene.check_intrinsics`, worded for 'K')."""
@@ -49,12 +51,16 @@ def _check_K(K, where: str) -> np.ndarray:
     if not np.all(np.isfinite(K)):
         raise BopFormatError(where, "'K' has NaN or infinite values")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise BopFormatError(where, f"'K' has non-positive focal lengths (fx {K[0, 0]:g}, fy {K[1, 1]:g}): "
-                             "they must be > 0 (pixels)")
+        raise BopFormatError(
+            where, f"'K' has non-positive focal lengths (fx {K[0, 0]:g}, fy {K[1, 1]:g}): they must be > 0 (pixels)"
+        )
     tol = 1e-6 * max(abs(K[0, 0]), abs(K[1, 1]), 1.0)
     if abs(K[1, 0]) > tol or abs(K[2, 0]) > 1e-9 or abs(K[2, 1]) > 1e-9 or abs(K[2, 2] - 1.0) > 1e-9:
-        raise BopFormatError(where, "'K' is not a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
-                             f"(rows 2-3 are {K[1].tolist()}, {K[2].tolist()}): transposed?")
+        raise BopFormatError(
+            where,
+            "'K' is not a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
+            f"(rows 2-3 are {K[1].tolist()}, {K[2].tolist()}): transposed?",
+        )
     return K
 
 
@@ -93,18 +99,23 @@ def parse_camera(spec: str, image_hw: tuple[int, int] | None = None) -> np.ndarr
             if len(hw) != 2 or min(hw) <= 0:
                 raise BopFormatError(where, f"'resolution' must be [H, W] (two positive integers), got {res}")
             if image_hw is not None and tuple(hw) != tuple(image_hw):
-                raise BopFormatError(where, f"'resolution' is [H, W] = {hw} but the image is "
-                                     f"{image_hw[0]}x{image_hw[1]} (H x W)")
+                raise BopFormatError(
+                    where, f"'resolution' is [H, W] = {hw} but the image is {image_hw[0]}x{image_hw[1]} (H x W)"
+                )
     if image_hw is not None:  # the rule of bop.scene.validate_camera: K of another image size is caught
         H, W = int(image_hw[0]), int(image_hw[1])
         cx, cy = float(K[0, 2]), float(K[1, 2])
         if not (0.0 <= cx < W and 0.0 <= cy < H) or abs(cx / W - 0.5) > 0.4:
-            raise BopFormatError(where, f"principal point ({cx:g}, {cy:g}) is outside or at the border of the "
-                                 f"{W}x{H} image: K does not match the image size")
+            raise BopFormatError(
+                where,
+                f"principal point ({cx:g}, {cy:g}) is outside or at the border of the "
+                f"{W}x{H} image: K does not match the image size",
+            )
     return K
 
 
 # ----------------------------------------------------------------------------------------------- meshes
+
 
 def parse_mesh_spec(spec: str) -> tuple[str, Path]:
     """'mug.ply' -> ('mug', Path('mug.ply')); 'mug=path/to/mesh.obj' -> ('mug', Path(...)). A spec that is
@@ -134,14 +145,18 @@ def load_meshes(specs: Sequence[str]) -> dict:
             raise InputError(f"--mesh {spec}", f"label '{label}' is given twice; name them: --mesh LABEL=PATH")
         mesh = load_mesh(path, allow_metres=True)  # every other check of load_mesh applies
         if mesh.diameter < MIN_DIAMETER_MM:  # load_mesh's own unit check, with a hint for this command
-            raise MeshError(str(path), f"diameter is {mesh.diameter:.4g}: the mesh looks like it is in metres; "
-                            f"meshes must be in millimetres: convert it with 'scflow models import {path} --out DIR "
-                            f"--scale 1000' and give --mesh {label}=DIR/obj_000001.ply")
+            raise MeshError(
+                str(path),
+                f"diameter is {mesh.diameter:.4g}: the mesh looks like it is in metres; "
+                f"meshes must be in millimetres: convert it with 'scflow models import {path} --out DIR "
+                f"--scale 1000' and give --mesh {label}=DIR/obj_000001.ply",
+            )
         meshes[label] = mesh
     return meshes
 
 
 # ---------------------------------------------------------------------------------------- initial poses
+
 
 def check_rotation(R: np.ndarray, where: str, tol: float = ROT_TOLERANCE) -> np.ndarray:
     """R (3,3) must be finite, orthonormal and of determinant +1 (within tol); -> R."""
@@ -158,10 +173,13 @@ def check_rotation(R: np.ndarray, where: str, tol: float = ROT_TOLERANCE) -> np.
 def quaternion_xyzw_to_matrix(q) -> np.ndarray:
     """Unit quaternion [x, y, z, w] (normalised here; HappyPose's order) -> R (3,3) float64."""
     x, y, z, w = (float(v) for v in np.asarray(q, dtype=np.float64).reshape(4) / np.linalg.norm(q))
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quaternion_xyzw(R: np.ndarray) -> list[float]:
@@ -189,16 +207,22 @@ def _entry_pose(e: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
             raise BopFormatError(where, "'TWO' quaternion is zero")
         t_m = numbers(two[1], 3, where, "TWO translation [x, y, z] (metres)")
         if t_m[2] > TWO_MAX_Z:
-            raise BopFormatError(where, f"'TWO' translation z = {t_m[2]:g} m: looks like millimetres; "
-                                 "TWO's translation is in metres (or give 't' in mm)")
+            raise BopFormatError(
+                where,
+                f"'TWO' translation z = {t_m[2]:g} m: looks like millimetres; "
+                "TWO's translation is in metres (or give 't' in mm)",
+            )
         return quaternion_xyzw_to_matrix(q), t_m * 1000.0
     if "R" not in e or "t" not in e:
         raise BopFormatError(where, "needs 'R' (3x3) and 't' (mm), or 'TWO' ([[qx, qy, qz, qw], [x, y, z]] in metres)")
     R = check_rotation(numbers(e["R"], 9, where, "R"), where)
     t = numbers(e["t"], 3, where, "t")
     if 0.0 < t[2] < METRES_MAX_Z:
-        raise BopFormatError(where, f"'t' has z = {t[2]:g} mm: looks like metres; 't' is in millimetres "
-                             "(multiply by 1000, or give HappyPose's 'TWO', whose translation is in metres)")
+        raise BopFormatError(
+            where,
+            f"'t' has z = {t[2]:g} mm: looks like metres; 't' is in millimetres "
+            "(multiply by 1000, or give HappyPose's 'TWO', whose translation is in metres)",
+        )
     return R, t
 
 
@@ -231,13 +255,15 @@ def load_initial_poses(path: str | os.PathLike, labels: Sequence[str] | None = N
             raise InputError(where, f"unknown label '{label}': no --mesh has it (meshes: {', '.join(labels)})")
         R, t = _entry_pose(e, where)
         if not t[2] > 0:
-            raise BopFormatError(where, f"translation z = {t[2]:g} mm: the object must be in front of the camera "
-                                 "(z > 0)")
+            raise BopFormatError(
+                where, f"translation z = {t[2]:g} mm: the object must be in front of the camera (z > 0)"
+            )
         out.append({"label": label, "R": R, "t": t})
     return out
 
 
 # ------------------------------------------------------------------------------------------- refinement
+
 
 def object_ids(trained_ids: Sequence[int], labels: Sequence[str]) -> dict[str, int]:
     """{label: internal obj id}: consecutive ids after the largest id the checkpoint was trained on, so a
@@ -259,9 +285,12 @@ def make_refiner(checkpoint: str | os.PathLike = "demo", meshes: Mapping | None 
     dev = resolve_device(device)
     model, cfg, meta = load_model_for_inference(checkpoint, dev)
     if not getattr(cfg, "class_agnostic", False):
-        raise CheckpointError(checkpoint, "is a per-class checkpoint (one pose head per trained object id); "
-                              "refining one image by mesh labels needs a class-agnostic one (scflow train's "
-                              "default, the shipped demo refiner); use the BOP path with your ids instead")
+        raise CheckpointError(
+            checkpoint,
+            "is a per-class checkpoint (one pose head per trained object id); "
+            "refining one image by mesh labels needs a class-agnostic one (scflow train's "
+            "default, the shipped demo refiner); use the BOP path with your ids instead",
+        )
     # The trained ids as Refiner.object_ids reads them (the checkpoint's record, else the model config's).
     trained = (meta.get("object_ids") if meta is not None else None) or getattr(cfg, "object_ids", ()) or ()
     ids = object_ids(trained, list(meshes or {}))
@@ -271,9 +300,16 @@ def make_refiner(checkpoint: str | os.PathLike = "demo", meshes: Mapping | None 
     return refiner, ids
 
 
-def refine_image(image: np.ndarray, K: np.ndarray, meshes: Mapping, initial: Sequence[dict],
-                 checkpoint: str | os.PathLike = "demo", refiner=None, ids: Mapping[str, int] | None = None,
-                 **kw) -> list[dict]:
+def refine_image(
+    image: np.ndarray,
+    K: np.ndarray,
+    meshes: Mapping,
+    initial: Sequence[dict],
+    checkpoint: str | os.PathLike = "demo",
+    refiner=None,
+    ids: Mapping[str, int] | None = None,
+    **kw,
+) -> list[dict]:
     """Refine the initial poses of the objects in one image.
 
     image (H,W,3) uint8 RGB; K (3,3) pixels (OpenCV); meshes {label: Mesh in mm}; initial: one dict per
@@ -302,11 +338,18 @@ def refine_image(image: np.ndarray, K: np.ndarray, meshes: Mapping, initial: Seq
     for j, e in enumerate(initial):
         Tj = res.poses[j].numpy()
         reason = res.reasons[j]
-        out.append({"label": e["label"], "R": Tj[:3, :3].copy(), "t": Tj[:3, 3].copy(),
-                    "R_init": T[j, :3, :3].copy(), "t_init": T[j, :3, 3].copy(),
-                    "confidence": float(res.confidence[j]),
-                    "status": "refined" if reason is None else f"unchanged: {reason}",
-                    "iter_poses": np.stack([p[j].numpy() for p in res.iter_poses])})
+        out.append(
+            {
+                "label": e["label"],
+                "R": Tj[:3, :3].copy(),
+                "t": Tj[:3, 3].copy(),
+                "R_init": T[j, :3, :3].copy(),
+                "t_init": T[j, :3, 3].copy(),
+                "confidence": float(res.confidence[j]),
+                "status": "refined" if reason is None else f"unchanged: {reason}",
+                "iter_poses": np.stack([p[j].numpy() for p in res.iter_poses]),
+            }
+        )
     return out
 
 
@@ -315,16 +358,24 @@ def results_json(results: Sequence[dict]) -> list[dict]:
     out = []
     for r in results:
         R, t = np.asarray(r["R"], dtype=np.float64), np.asarray(r["t"], dtype=np.float64)
-        out.append({"label": r["label"], "R": R.tolist(), "t": t.tolist(),
-                    "R_init": np.asarray(r["R_init"], dtype=np.float64).tolist(),
-                    "t_init": np.asarray(r["t_init"], dtype=np.float64).tolist(),
-                    "TWO": [matrix_to_quaternion_xyzw(R), (t / 1000.0).tolist()],
-                    "confidence": round(float(r["confidence"]), 6), "status": r["status"]})
+        out.append(
+            {
+                "label": r["label"],
+                "R": R.tolist(),
+                "t": t.tolist(),
+                "R_init": np.asarray(r["R_init"], dtype=np.float64).tolist(),
+                "t_init": np.asarray(r["t_init"], dtype=np.float64).tolist(),
+                "TWO": [matrix_to_quaternion_xyzw(R), (t / 1000.0).tolist()],
+                "confidence": round(float(r["confidence"]), 6),
+                "status": r["status"],
+            }
+        )
     return out
 
 
-def overlay(renderer, image: np.ndarray, K: np.ndarray, ids: Mapping[str, int], results: Sequence[dict],
-            thickness: int = 2) -> np.ndarray:
+def overlay(
+    renderer, image: np.ndarray, K: np.ndarray, ids: Mapping[str, int], results: Sequence[dict], thickness: int = 2
+) -> np.ndarray:
     """(H,W,3) uint8: the image with each instance's contour at its initial pose (red) and refined pose
     (green). renderer: one holding the meshes under `ids` (the refiner's, after `refine_image`)."""
     import torch
@@ -336,5 +387,12 @@ def overlay(renderer, image: np.ndarray, K: np.ndarray, ids: Mapping[str, int], 
     for j, r in enumerate(results):
         T0[j, :3, :3], T0[j, :3, 3] = r["R_init"], r["t_init"]
         T1[j, :3, :3], T1[j, :3, 3] = r["R"], r["t"]
-    return refinement_figure(renderer, image, K, [ids[r["label"]] for r in results], torch.from_numpy(T0),
-                             torch.from_numpy(T1), thickness=thickness)
+    return refinement_figure(
+        renderer,
+        image,
+        K,
+        [ids[r["label"]] for r in results],
+        torch.from_numpy(T0),
+        torch.from_numpy(T1),
+        thickness=thickness,
+    )

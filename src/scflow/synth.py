@@ -6,6 +6,7 @@ px_count_all), composite by nearest depth, then jitter light/colour and add nois
 Every image draws from its own generator seeded by (seed, image index), so output is byte-identical for a
 seed and an interrupted run resumes at the first unfinished image without touching finished ones.
 """
+
 from __future__ import annotations
 
 import json
@@ -78,8 +79,9 @@ def default_K(width: int, height: int) -> np.ndarray:
 MIN_OBJECT_PX = 10.0
 
 
-def fit_warnings(diameters: dict[int, float], K: np.ndarray, width: int, height: int,
-                 z_range: tuple[float, float] = Z_RANGE_MM) -> list[str]:
+def fit_warnings(
+    diameters: dict[int, float], K: np.ndarray, width: int, height: int, z_range: tuple[float, float] = Z_RANGE_MM
+) -> list[str]:
     """One line per object that cannot fit the synth camera distances: diameters {obj_id: mm}, K the
     camera; an object is about fx * diameter / z pixels across at distance z. Warns when it is wider than
     the frame (its shorter side) at the nearest distance, or under MIN_OBJECT_PX at the farthest: both
@@ -92,15 +94,19 @@ def fit_warnings(diameters: dict[int, float], K: np.ndarray, width: int, height:
         d = float(diameters[o])
         big, small = f * d / near, f * d / far
         if big > side:
-            out.append(f"warning: obj {o} (diameter {d:.4g} mm) is {big:.0f} px across at the nearest camera "
-                       f"distance ({near:g} mm; {small:.0f} px at {far:g} mm), more than the {width}x{height} "
-                       "frame: is its model in millimetres? (re-import it with `scflow models import --scale "
-                       "NAME=FACTOR`)")
+            out.append(
+                f"warning: obj {o} (diameter {d:.4g} mm) is {big:.0f} px across at the nearest camera "
+                f"distance ({near:g} mm; {small:.0f} px at {far:g} mm), more than the {width}x{height} "
+                "frame: is its model in millimetres? (re-import it with `scflow models import --scale "
+                "NAME=FACTOR`)"
+            )
         elif small < MIN_OBJECT_PX:
-            out.append(f"warning: obj {o} (diameter {d:.4g} mm) is only {small:.1f} px across at the farthest "
-                       f"camera distance ({far:g} mm), under {MIN_OBJECT_PX:g} px on this {width}x{height} "
-                       "camera: is its model in millimetres? (re-import it with `scflow models import --scale "
-                       "NAME=FACTOR`)")
+            out.append(
+                f"warning: obj {o} (diameter {d:.4g} mm) is only {small:.1f} px across at the farthest "
+                f"camera distance ({far:g} mm), under {MIN_OBJECT_PX:g} px on this {width}x{height} "
+                "camera: is its model in millimetres? (re-import it with `scflow models import --scale "
+                "NAME=FACTOR`)"
+            )
     return out
 
 
@@ -108,11 +114,13 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """(3,3) rotation uniform on SO(3) (normalised Gaussian quaternion)."""
     q = rng.normal(size=4)
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def sample_arrangement(
@@ -121,8 +129,8 @@ def sample_arrangement(
     """A cluster of objects around a random image point at similar depths, so that they occlude.
 
     radii: obj_id -> bounding radius (max |vertex|, mm). Bounding spheres may overlap by at most 15% of
-    the radii sum (bounding spheres are loose, so actual interpenetration is slight, like objects resting against each other); centres project
-    inside the image so objects are at most partly truncated.
+    the radii sum (bounding spheres are loose, so actual interpenetration is slight, like objects resting against
+    each other); centres project inside the image so objects are at most partly truncated.
     """
     ids = sorted(radii)
     n = int(rng.integers(n_range[0], n_range[1] + 1))
@@ -233,8 +241,14 @@ def composite(depths: np.ndarray, masks: np.ndarray, dist_factor: np.ndarray, de
     return front, scene, visib
 
 
-def gt_info_entry(mask_roi: np.ndarray, roi_xy: tuple[int, int], mask_win: np.ndarray, visib_win: np.ndarray,
-                  scene_win: np.ndarray, win_xy: tuple[int, int]) -> dict:
+def gt_info_entry(
+    mask_roi: np.ndarray,
+    roi_xy: tuple[int, int],
+    mask_win: np.ndarray,
+    visib_win: np.ndarray,
+    scene_win: np.ndarray,
+    win_xy: tuple[int, int],
+) -> dict:
     """One scene_gt_info.json entry (BOP calc_gt_info).
 
     mask_roi: the whole silhouette on the render box whose top-left pixel is image pixel roi_xy (it may lie
@@ -288,7 +302,9 @@ def random_light(rng: np.random.Generator):
     from scflow.render.base import Light
 
     d = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -rng.uniform(0.35, 1.0)])
-    return Light(direction=d / np.linalg.norm(d), ambient=float(rng.uniform(0.2, 0.55)), diffuse=float(rng.uniform(0.45, 0.9)))
+    return Light(
+        direction=d / np.linalg.norm(d), ambient=float(rng.uniform(0.2, 0.55)), diffuse=float(rng.uniform(0.45, 0.9))
+    )
 
 
 @dataclass
@@ -303,8 +319,16 @@ class SceneRender:
     gt_info: list[dict]
 
 
-def render_scene(renderer, objects: list[SceneObject], radii: dict[int, float], K: np.ndarray, width: int,
-                 height: int, light=None, dist_factor: np.ndarray | None = None) -> SceneRender:
+def render_scene(
+    renderer,
+    objects: list[SceneObject],
+    radii: dict[int, float],
+    K: np.ndarray,
+    width: int,
+    height: int,
+    light=None,
+    dist_factor: np.ndarray | None = None,
+) -> SceneRender:
     """Render every object alone in ONE batched call on the box holding all silhouettes, then composite."""
     import torch
 
@@ -341,9 +365,18 @@ def render_scene(renderer, objects: list[SceneObject], radii: dict[int, float], 
     return SceneRender(rgb, scene_depth, masks, visib, info)
 
 
-def render_image(renderer, rng: np.random.Generator, radii: dict[int, float], K: np.ndarray, width: int, height: int,
-                 n_range: tuple[int, int], backgrounds: ImageBackgrounds | None, dist_factor: np.ndarray,
-                 noise: np.ndarray) -> SynthImage:
+def render_image(
+    renderer,
+    rng: np.random.Generator,
+    radii: dict[int, float],
+    K: np.ndarray,
+    width: int,
+    height: int,
+    n_range: tuple[int, int],
+    backgrounds: ImageBackgrounds | None,
+    dist_factor: np.ndarray,
+    noise: np.ndarray,
+) -> SynthImage:
     """Sample an arrangement, render and composite it, put it on a background and augment it."""
     objects = sample_arrangement(rng, radii, K, width, height, n_range)
     light = random_light(rng)
@@ -449,20 +482,58 @@ def _prepare_out_dir(models_dir: Path, out_dir: Path, split: str, config: dict) 
         old = json.loads(cfg_path.read_text())
         diff = sorted(k for k in config if old.get(k) != config[k])
         if diff:
-            raise InputError(str(cfg_path), f"this split was generated with other settings ({', '.join(diff)}); "
-                             "resume with the same settings or use a new --out folder")
+            raise InputError(
+                str(cfg_path),
+                f"this split was generated with other settings ({', '.join(diff)}); "
+                "resume with the same settings or use a new --out folder",
+            )
     else:
         write_json_atomic(cfg_path, config)
     cam_path = out_dir / "camera.json"
     if not cam_path.exists():
         K = np.asarray(config["cam_K"]).reshape(3, 3)
-        write_json_atomic(cam_path, {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": DEPTH_SCALE, "fx": K[0, 0],
-                                     "fy": K[1, 1], "height": config["height"], "width": config["width"]})
+        write_json_atomic(
+            cam_path,
+            {
+                "cx": K[0, 2],
+                "cy": K[1, 2],
+                "depth_scale": DEPTH_SCALE,
+                "fx": K[0, 0],
+                "fy": K[1, 1],
+                "height": config["height"],
+                "width": config["width"],
+            },
+        )
 
 
-def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, seed: int = 0,
-               objects_per_image: tuple[int, int] = (3, 6), width: int = 640, height: int = 480,
-               backgrounds_dir=None, progress: bool = True, backend: str = "gl", warn=None) -> SynthSummary:
+def _check_arguments(models_dir: Path, split: str, objects_per_image, n_images: int, width: int, height: int):
+    """synthesize's arguments -> (min, max) objects per image; InputError naming the first bad one."""
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_\-]*", split):
+        raise InputError("--split", f"{split!r} is not a plain folder name (letters, digits, _ and -)")
+    lo, hi = int(objects_per_image[0]), int(objects_per_image[1])
+    if not 1 <= lo <= hi:
+        raise InputError("--objects-per-image", f"need 1 <= MIN <= MAX, got {lo}-{hi}")
+    if n_images < 0 or width < 16 or height < 16:
+        raise InputError("synth", f"need images >= 0 and size >= 16x16, got {n_images} images of {width}x{height}")
+    if not (models_dir / "models_info.json").is_file():
+        raise InputError(str(models_dir), "not a BOP models folder (no models_info.json)")
+    return lo, hi
+
+
+def synthesize(
+    models_dir,
+    out_dir,
+    split: str = "train",
+    n_images: int = 100,
+    seed: int = 0,
+    objects_per_image: tuple[int, int] = (3, 6),
+    width: int = 640,
+    height: int = 480,
+    backgrounds_dir=None,
+    progress: bool = True,
+    backend: str = "gl",
+    warn=None,
+) -> SynthSummary:
     """Write (or resume) a BOP split `out_dir/split` of `n_images` synthetic images; -> SynthSummary.
 
     Images go to scenes 000000, 000001, ... of 1000 images each; test splits (name starting with "test")
@@ -476,15 +547,7 @@ def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, s
     from scflow.render.base import create_renderer
 
     models_dir, out_dir = Path(models_dir), Path(out_dir)
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_\-]*", split):
-        raise InputError("--split", f"{split!r} is not a plain folder name (letters, digits, _ and -)")
-    lo, hi = int(objects_per_image[0]), int(objects_per_image[1])
-    if not 1 <= lo <= hi:
-        raise InputError("--objects-per-image", f"need 1 <= MIN <= MAX, got {lo}-{hi}")
-    if n_images < 0 or width < 16 or height < 16:
-        raise InputError("synth", f"need images >= 0 and size >= 16x16, got {n_images} images of {width}x{height}")
-    if not (models_dir / "models_info.json").is_file():
-        raise InputError(str(models_dir), "not a BOP models folder (no models_info.json)")
+    lo, hi = _check_arguments(models_dir, split, objects_per_image, n_images, width, height)
     infos = load_models_info(models_dir / "models_info.json")
     meshes = load_models(models_dir, sorted(infos))  # every object in models_info.json, each with its .ply
     backgrounds = ImageBackgrounds(backgrounds_dir) if backgrounds_dir else None
@@ -494,9 +557,16 @@ def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, s
             print(msg, file=sys.stderr, flush=True)
         else:
             warn(msg)
-    config = {"version": SYNTH_VERSION, "seed": int(seed), "objects_per_image": [lo, hi], "width": int(width),
-              "height": int(height), "cam_K": K.reshape(9).tolist(), "obj_ids": sorted(int(o) for o in infos),
-              "backgrounds": str(Path(backgrounds_dir).resolve()) if backgrounds_dir else None}
+    config = {
+        "version": SYNTH_VERSION,
+        "seed": int(seed),
+        "objects_per_image": [lo, hi],
+        "width": int(width),
+        "height": int(height),
+        "cam_K": K.reshape(9).tolist(),
+        "obj_ids": sorted(int(o) for o in infos),
+        "backgrounds": str(Path(backgrounds_dir).resolve()) if backgrounds_dir else None,
+    }
     out_dir.mkdir(parents=True, exist_ok=True)
     _prepare_out_dir(models_dir, out_dir, split, config)
 
@@ -561,6 +631,13 @@ def synthesize(models_dir, out_dir, split: str = "train", n_images: int = 100, s
     if split.startswith("test"):
         write_test_targets(out_dir, split)
     secs = time.perf_counter() - t0
-    return SynthSummary(out_dir, split, n_images, n_written, n_skipped, secs,
-                        n_scenes=(n_images + IMAGES_PER_SCENE - 1) // IMAGES_PER_SCENE,
-                        images_per_s=n_written / secs if secs > 0 and n_written else 0.0)
+    return SynthSummary(
+        out_dir,
+        split,
+        n_images,
+        n_written,
+        n_skipped,
+        secs,
+        n_scenes=(n_images + IMAGES_PER_SCENE - 1) // IMAGES_PER_SCENE,
+        images_per_s=n_written / secs if secs > 0 and n_written else 0.0,
+    )

@@ -8,6 +8,7 @@ non-determinism). Multi-process: launched by torchrun (WORLD_SIZE/RANK/LOCAL_RAN
 loop uses DDP (nccl on GPUs, gloo on CPU); rank r draws samples (step * world + r) * B + j; only rank 0
 writes checkpoints, metrics and the progress bar.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,28 +40,28 @@ class TrainOptions:
     seed: int | None = None
     checkpoint_every: int | None = None
     checkpoint_minutes: float = 5.0
-    snapshots: bool = False               # also keep step_%07d checkpoints
+    snapshots: bool = False  # also keep step_%07d checkpoints
     workers: int = 0
-    cache_mb: float = 2048.0              # decoded training images kept in memory per process (data.ImageCache)
+    cache_mb: float = 2048.0  # decoded training images kept in memory per process (data.ImageCache)
     split: str = "train"
     device: str = "auto"
-    precision: str = "auto"               # runtime.py: auto (fp16 + GradScaler on CUDA, fp32 on CPU) | fp32 | bf16 | fp16
+    precision: str = "auto"  # runtime.py: auto (fp16 + GradScaler on CUDA, fp32 on CPU) | fp32 | bf16 | fp16
     objects: list[int] | None = None
     renderer: str = "auto"
     min_visib: float = 0.2
     log_every: int | None = None
     progress: bool = True
-    stop_after: int | None = None         # leave after this many steps of the schedule (tests, time slots)
+    stop_after: int | None = None  # leave after this many steps of the schedule (tests, time slots)
     overrides: dict = field(default_factory=dict)  # TrainConfig field overrides
     model_overrides: dict = field(default_factory=dict)  # ModelConfig field overrides (lookup, pose, ...)
-    init_from: str | None = None          # start from these weights (fine-tuning); a new schedule and optimiser;
-                                          # what may differ (variant, crop size): init_from.py
-    pixel_convention: str | None = None   # opencv | corner for every --data root; None: each root's scflow.json
-    novel_objects: bool = False           # mark the (class-agnostic) checkpoint for objects it never saw
-    val_data: str | None = None           # BOP dataset of the held-out validation crops (None: no validation)
+    init_from: str | None = None  # start from these weights (fine-tuning); a new schedule and optimiser;
+    # what may differ (variant, crop size): init_from.py
+    pixel_convention: str | None = None  # opencv | corner for every --data root; None: each root's scflow.json
+    novel_objects: bool = False  # mark the (class-agnostic) checkpoint for objects it never saw
+    val_data: str | None = None  # BOP dataset of the held-out validation crops (None: no validation)
     val_split: str = "val"
-    val_every: int = 500                  # validate every N steps and at the end; keep `best` beside `last`
-    val_n: int = 256                      # held-out crops per protocol
+    val_every: int = 500  # validate every N steps and at the end; keep `best` beside `last`
+    val_n: int = 256  # held-out crops per protocol
 
 
 @dataclass
@@ -81,8 +82,9 @@ def one_cycle(optimizer: torch.optim.Optimizer, tc, steps: int):
     """
     total = max(int(steps), 4)
     pct = min(max(float(tc.pct_start), 2.0 / total), 0.5)
-    return torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=tc.lr, total_steps=total, pct_start=pct,
-                                               anneal_strategy="linear", cycle_momentum=False)
+    return torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=tc.lr, total_steps=total, pct_start=pct, anneal_strategy="linear", cycle_momentum=False
+    )
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -95,8 +97,13 @@ def resolve_configs(opts: TrainOptions):
 
     mcfg, tc = get_preset(opts.config, **opts.model_overrides)
     upd = dict(opts.overrides)
-    for name, key in (("steps", "steps"), ("batch_size", "batch_size"), ("seed", "seed"),
-                      ("checkpoint_every", "ckpt_every"), ("log_every", "log_every")):
+    for name, key in (
+        ("steps", "steps"),
+        ("batch_size", "batch_size"),
+        ("seed", "seed"),
+        ("checkpoint_every", "ckpt_every"),
+        ("log_every", "log_every"),
+    ):
         v = getattr(opts, name)
         if v is not None:
             upd[key] = v
@@ -120,8 +127,9 @@ def forward_batch(model, batch: dict, renderer, objects, mcfg, device, autocast_
     return out, render, depth0, b
 
 
-def compute_loss(out: dict, b: dict, depth0: torch.Tensor, tc,
-                 pose_loss: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
+def compute_loss(
+    out: dict, b: dict, depth0: torch.Tensor, tc, pose_loss: bool = True
+) -> tuple[torch.Tensor, dict[str, float]]:
     """Sequence loss of scflow.losses in float32 -> (scalar loss, {component: value}).
 
     pose_loss=False (the PnP variants: their poses come from OpenCV, without gradient) drops the pose term
@@ -133,9 +141,17 @@ def compute_loss(out: dict, b: dict, depth0: torch.Tensor, tc,
     out32 = {k: [x.float() for x in v] if isinstance(v, list) else v for k, v in out.items()}
     if not pose_loss:
         out32["poses"] = []
-    loss, parts = sequence_loss(out32, T_gt=b["T_gt"].float(), points=b["points"].float(),
-                                diameter=b["diameter"].float(), symmetric=b["symmetric"], flow_gt=flow_gt,
-                                flow_valid=valid, render_mask=depth0 > 0, cfg=tc)
+    loss, parts = sequence_loss(
+        out32,
+        T_gt=b["T_gt"].float(),
+        points=b["points"].float(),
+        diameter=b["diameter"].float(),
+        symmetric=b["symmetric"],
+        flow_gt=flow_gt,
+        flow_valid=valid,
+        render_mask=depth0 > 0,
+        cfg=tc,
+    )
     return loss, {k: float(v) for k, v in parts.items() if k != "total"}
 
 
@@ -162,9 +178,12 @@ def evaluate(model, batches: list[dict], renderer, objects, mcfg, device) -> dic
         f0.append(float((flow.norm(dim=1) * v).sum() / n))
         f1.append(float(((out["flows"][-1].float() - flow).norm(dim=1) * v).sum() / n))
     model.train(was)
-    return {"add0_mm": float(torch.cat(e0).mean()),
-            "add_mm": float(torch.cat(e1).mean()) if e1 else math.nan,
-            "epe0_px": sum(f0) / len(f0), "epe_px": sum(f1) / len(f1)}
+    return {
+        "add0_mm": float(torch.cat(e0).mean()),
+        "add_mm": float(torch.cat(e1).mean()) if e1 else math.nan,
+        "epe0_px": sum(f0) / len(f0),
+        "epe_px": sum(f1) / len(f1),
+    }
 
 
 # ------------------------------------------------------------------------------------------ set-up of a run
@@ -175,20 +194,20 @@ class Run:
     opts: TrainOptions
     dist: Dist
     out_dir: Path
-    mcfg: object                 # ModelConfig (object_ids filled in)
-    tc: object                   # TrainConfig
-    objects: object              # data.ObjectSet
+    mcfg: object  # ModelConfig (object_ids filled in)
+    tc: object  # TrainConfig
+    objects: object  # data.ObjectSet
     meshes: dict
-    dataset: object              # data.CropDataset
-    model: torch.nn.Module       # DDP-wrapped when world > 1
+    dataset: object  # data.CropDataset
+    model: torch.nn.Module  # DDP-wrapped when world > 1
     optimizer: torch.optim.Optimizer
     scheduler: object
     scaler: torch.amp.GradScaler
-    autocast: object             # () -> context manager
-    start: int                   # first step to run
-    end: int                     # one past the last step of this call (stop_after)
-    resumed_from: dict | None    # the checkpoint's "extra" (time, CPU, best validation) when resuming
-    meta: dict                   # what every checkpoint records besides the weights
+    autocast: object  # () -> context manager
+    start: int  # first step to run
+    end: int  # one past the last step of this call (stop_after)
+    resumed_from: dict | None  # the checkpoint's "extra" (time, CPU, best validation) when resuming
+    meta: dict  # what every checkpoint records besides the weights
 
     @property
     def stem(self) -> Path:
@@ -223,8 +242,10 @@ def setup_run(opts: TrainOptions) -> Run:
     else:
         objects_ids = opts.objects
     if novel and not mcfg.class_agnostic:
-        raise InputError("--novel-objects", "needs a class-agnostic model (per-object pose heads cannot "
-                                            "refine objects they were not trained on)")
+        raise InputError(
+            "--novel-objects",
+            "needs a class-agnostic model (per-object pose heads cannot refine objects they were not trained on)",
+        )
     # Precision is this command's choice, also on resume: it does not change what the weights mean.
     precision = check_precision(opts.precision, dist.device, allow_auto=True)
     tc = dataclasses.replace(tc, amp={"fp32": "none"}.get(precision, precision))
@@ -233,8 +254,7 @@ def setup_run(opts: TrainOptions) -> Run:
     objects, meshes = build_objects(datasets, objects_ids, n_points=tc.n_points)
     mcfg = dataclasses.replace(mcfg, object_ids=tuple(objects.obj_ids))
     index = build_index(sources, objects.obj_ids, opts.min_visib)
-    dataset = CropDataset(sources, index, objects, mcfg.crop_size, tc, tc.seed, augment=True,
-                          cache_mb=opts.cache_mb)
+    dataset = CropDataset(sources, index, objects, mcfg.crop_size, tc, tc.seed, augment=True, cache_mb=opts.cache_mb)
 
     torch.manual_seed(tc.seed)  # the initial weights are a function of the seed
     model = SCFlow(mcfg).to(dist.device)
@@ -258,10 +278,32 @@ def setup_run(opts: TrainOptions) -> Run:
     precision = {"none": "fp32"}.get(tc.amp, tc.amp)
     autocast_ctx = nullcontext if precision == "fp32" else (lambda: autocast(dist.device, precision))
     end = tc.steps if opts.stop_after is None else min(tc.steps, start + int(opts.stop_after))
-    meta = {"object_ids": objects.obj_ids, "diameters": objects.diameters, "symmetric": objects.symmetric,
-            "train_config": dataclasses.asdict(tc), "novel_objects": novel}
-    return Run(opts, dist, out_dir, mcfg, tc, objects, meshes, dataset, model, optimizer, scheduler, scaler,
-               autocast_ctx, start, end, (doc or {}).get("extra", {}) if resuming else None, meta)
+    meta = {
+        "object_ids": objects.obj_ids,
+        "diameters": objects.diameters,
+        "symmetric": objects.symmetric,
+        "train_config": dataclasses.asdict(tc),
+        "novel_objects": novel,
+    }
+    return Run(
+        opts,
+        dist,
+        out_dir,
+        mcfg,
+        tc,
+        objects,
+        meshes,
+        dataset,
+        model,
+        optimizer,
+        scheduler,
+        scaler,
+        autocast_ctx,
+        start,
+        end,
+        (doc or {}).get("extra", {}) if resuming else None,
+        meta,
+    )
 
 
 class Clock:
@@ -303,10 +345,13 @@ def train_step(run: Run, renderer, batch: dict, step: int, progress: Progress) -
     if dist.world > 1:
         torch.distributed.all_reduce(bad)
     if bad.item() > 0:
-        kept = f"{run.stem}.json (step {progress.last_saved})" if progress.last_saved is not None else "none written yet"
+        kept = (
+            f"{run.stem}.json (step {progress.last_saved})" if progress.last_saved is not None else "none written yet"
+        )
         comp = ", ".join(f"{k}={v:.4g}" for k, v in parts.items())
-        raise TrainingError(f"step {step}: loss is {float(loss.detach())} ({comp}); training stopped, "
-                            f"last good checkpoint kept: {kept}")
+        raise TrainingError(
+            f"step {step}: loss is {float(loss.detach())} ({comp}); training stopped, last good checkpoint kept: {kept}"
+        )
     run.optimizer.zero_grad(set_to_none=True)
     run.scaler.scale(loss).backward()
     run.scaler.unscale_(run.optimizer)
@@ -338,8 +383,15 @@ class Keeper:
         if opts.val_data and run.dist.main:
             from scflow.validate import HeldOut
 
-            self.heldout = HeldOut(opts.val_data, opts.val_split, run.objects, run.mcfg.crop_size, run.tc,
-                                   n=opts.val_n, min_visib=opts.min_visib)
+            self.heldout = HeldOut(
+                opts.val_data,
+                opts.val_split,
+                run.objects,
+                run.mcfg.crop_size,
+                run.tc,
+                n=opts.val_n,
+                min_visib=opts.min_visib,
+            )
             self.val_log = MetricsLog(run.out_dir / "val.csv", run.start, VAL_FIELDS, tensorboard=False)
 
     def after_step(self, done: int, progress: Progress) -> None:
@@ -348,8 +400,11 @@ class Keeper:
         run = self.run
         if self.heldout is not None and (done % max(run.opts.val_every, 1) == 0 or done == run.tc.steps):
             self.validate(done)
-        if (self.every and done % self.every == 0) or done == run.end or \
-                time.perf_counter() - self.t_ckpt > 60.0 * run.opts.checkpoint_minutes:
+        if (
+            (self.every and done % self.every == 0)
+            or done == run.end
+            or time.perf_counter() - self.t_ckpt > 60.0 * run.opts.checkpoint_minutes
+        ):
             self.save(done)
             progress.last_saved, self.t_ckpt = done, time.perf_counter()
 
@@ -359,16 +414,30 @@ class Keeper:
 
         run, clock = self.run, self.clock
         c0 = cpu_seconds()
-        res = self.heldout.evaluate(getattr(run.model, "module", run.model), self.renderer, run.objects, run.mcfg,
-                                    run.dist.device)
+        res = self.heldout.evaluate(
+            getattr(run.model, "module", run.model), self.renderer, run.objects, run.mcfg, run.dist.device
+        )
         clock.val_cpu += cpu_seconds() - c0
-        row = {"step": step, "crops": step * run.tc.batch_size * run.dist.world, "elapsed_s": clock.elapsed(),
-               "cpu_s": clock.train_cpu(), "val_cpu_s": clock.val_cpu, **res}
+        row = {
+            "step": step,
+            "crops": step * run.tc.batch_size * run.dist.world,
+            "elapsed_s": clock.elapsed(),
+            "cpu_s": clock.train_cpu(),
+            "val_cpu_s": clock.val_cpu,
+            **res,
+        }
         self.val_log.write(row)
         if is_better(res, self.best):
             self.best = {**res, "step": step}
-            ckpt.save_checkpoint(run.out_dir / "best", run.model, run.mcfg, {**run.meta, "step": step}, None, None,
-                                 {"val": row, "val_data": f"{run.opts.val_data}/{run.opts.val_split}"})
+            ckpt.save_checkpoint(
+                run.out_dir / "best",
+                run.model,
+                run.mcfg,
+                {**run.meta, "step": step},
+                None,
+                None,
+                {"val": row, "val_data": f"{run.opts.val_data}/{run.opts.val_split}"},
+            )
 
     def save(self, step: int) -> None:
         from scflow import checkpoint as ckpt
@@ -376,9 +445,14 @@ class Keeper:
         run, clock = self.run, self.clock
         if not run.dist.main:
             return
-        extra = {"grad_scaler": run.scaler.state_dict() if run.scaler.is_enabled() else None,
-                 "world_size": run.dist.world, "elapsed_s": clock.elapsed(), "cpu_s": clock.train_cpu(),
-                 "val_cpu_s": clock.val_cpu, "best_val": self.best}
+        extra = {
+            "grad_scaler": run.scaler.state_dict() if run.scaler.is_enabled() else None,
+            "world_size": run.dist.world,
+            "elapsed_s": clock.elapsed(),
+            "cpu_s": clock.train_cpu(),
+            "val_cpu_s": clock.val_cpu,
+            "best_val": self.best,
+        }
         meta = {**run.meta, "step": step}
         ckpt.save_checkpoint(run.stem, run.model, run.mcfg, meta, run.optimizer, run.scheduler, extra)
         if run.opts.snapshots:
@@ -400,8 +474,9 @@ def train(opts: TrainOptions) -> TrainResult:
     tc, dist = run.tc, run.dist
     # Workers fork when the iterator is created, i.e. here, before the renderer's lazy GL context exists.
     it = iter(make_loader(run.dataset, tc.batch_size, run.start, run.end, opts.workers, dist.rank, dist.world))
-    renderer = renderer_for(run.objects, run.meshes, opts.renderer,
-                            device=str(dist.device) if opts.renderer != "gl" else "cpu")
+    renderer = renderer_for(
+        run.objects, run.meshes, opts.renderer, device=str(dist.device) if opts.renderer != "gl" else "cpu"
+    )
     log = MetricsLog(run.out_dir / "metrics.csv", run.start) if dist.main else None
     keeper = Keeper(run, renderer)  # builds the held-out crops: not part of the run's time and CPU
     clock = keeper.clock = Clock(run.resumed_from)
@@ -429,9 +504,11 @@ def train(opts: TrainOptions) -> TrainResult:
             keeper.save(progress.completed)
             progress.last_saved = progress.completed
         if dist.main:  # what to do next, printed by the CLI after "interrupted"
-            err.scflow_note = (f"checkpointed at step {progress.last_saved} ({run.stem}.json): rerun the same "
-                               f"command with --resume" if progress.last_saved is not None else
-                               "no checkpoint written yet")
+            err.scflow_note = (
+                f"checkpointed at step {progress.last_saved} ({run.stem}.json): rerun the same command with --resume"
+                if progress.last_saved is not None
+                else "no checkpoint written yet"
+            )
         raise
     finally:
         bar.close()
@@ -441,8 +518,14 @@ def train(opts: TrainOptions) -> TrainResult:
         del it
         if dist.world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
-    return TrainResult(run.end, values["loss"], Path(f"{run.stem}.json"), run.out_dir / "metrics.csv",
-                       run.objects.obj_ids, time.perf_counter() - clock.t0)
+    return TrainResult(
+        run.end,
+        values["loss"],
+        Path(f"{run.stem}.json"),
+        run.out_dir / "metrics.csv",
+        run.objects.obj_ids,
+        time.perf_counter() - clock.t0,
+    )
 
 
 def _log_samples(folder: str, rank: int, step: int, ks: list[int]) -> None:
@@ -462,12 +545,18 @@ def _resume_train_config(doc: dict, tc, opts: TrainOptions):
     for name, key in (("steps", "steps"), ("batch_size", "batch_size"), ("seed", "seed")):
         v = getattr(opts, name)
         if v is not None and v != getattr(old, key):
-            raise InputError(f"--{name.replace('_', '-')}", f"the checkpoint was trained with {key}={getattr(old, key)}, "
-                                                            f"got {v}; resume with the same value or start a new --out")
+            raise InputError(
+                f"--{name.replace('_', '-')}",
+                f"the checkpoint was trained with {key}={getattr(old, key)}, "
+                f"got {v}; resume with the same value or start a new --out",
+            )
     for key, v in opts.overrides.items():
         if key in known and _as_json(v) != _as_json(getattr(old, key)):
-            raise InputError(f"--{key.replace('_', '-')}", f"the checkpoint was trained with {key}={getattr(old, key)!r}, "
-                                                           f"got {v!r}; resume with the same value or start a new --out")
+            raise InputError(
+                f"--{key.replace('_', '-')}",
+                f"the checkpoint was trained with {key}={getattr(old, key)!r}, "
+                f"got {v!r}; resume with the same value or start a new --out",
+            )
     keep = {"num_workers": opts.workers}
     if opts.checkpoint_every is not None:
         keep["ckpt_every"] = opts.checkpoint_every
@@ -488,11 +577,17 @@ def _resume_model_config(doc: dict, mcfg, opts: TrainOptions, where: str):
 
     saved = doc["model_config"]
     if saved.get("name") != mcfg.name:
-        raise InputError("--config", f"the checkpoint was trained with the {saved.get('name')!r} preset, got "
-                                     f"{mcfg.name!r}; resume with --config {saved.get('name')} or start a new --out")
+        raise InputError(
+            "--config",
+            f"the checkpoint was trained with the {saved.get('name')!r} preset, got "
+            f"{mcfg.name!r}; resume with --config {saved.get('name')} or start a new --out",
+        )
     for key, v in opts.model_overrides.items():
         if key in saved and saved[key] != _as_json(v):
-            raise InputError(f"--{key.replace('_', '-')}", f"the checkpoint was trained with {key}={saved[key]!r}, "
-                                                           f"got {v!r}; resume with the same value or start a new --out")
+            raise InputError(
+                f"--{key.replace('_', '-')}",
+                f"the checkpoint was trained with {key}={saved[key]!r}, "
+                f"got {v!r}; resume with the same value or start a new --out",
+            )
     cfg, _ = config_from_dict({"model": saved}, where=f"{where} model_config")
     return cfg

@@ -10,6 +10,7 @@ Per protocol: ADD(-S)-0.1d (share of crops whose final-iteration ADD, or ADD-S f
 below 10% of the diameter), mean ADD(-S) in mm, and the flow end-point error (px, over gt_flow's valid
 pixels) of the final flow, with the same three for the initial poses (zero flow).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,16 +27,27 @@ def add_s(T_pred: torch.Tensor, T_gt: torch.Tensor, points: torch.Tensor, symmet
     from scflow.losses import point_match_distance
 
     pts = points.float()
-    return point_match_distance(transform_points(T_gt.float(), pts), transform_points(T_pred.float(), pts),
-                                symmetric, "l2")
+    return point_match_distance(
+        transform_points(T_gt.float(), pts), transform_points(T_pred.float(), pts), symmetric, "l2"
+    )
 
 
 class HeldOut:
     """The fixed validation crops of one split, per protocol (built once, CPU tensors)."""
 
-    def __init__(self, data: str, split: str, objects, crop_size: int, train_cfg, n: int = 256,
-                 seed: int = 20231, batch_size: int = 32, min_visib: float = 0.2,
-                 protocols: tuple[str, ...] = ("detector", "paper")):
+    def __init__(
+        self,
+        data: str,
+        split: str,
+        objects,
+        crop_size: int,
+        train_cfg,
+        n: int = 256,
+        seed: int = 20231,
+        batch_size: int = 32,
+        min_visib: float = 0.2,
+        protocols: tuple[str, ...] = ("detector", "paper"),
+    ):
         from scflow.data import CropDataset, build_index, heldout_batches, open_sources
         from scflow.errors import InputError
 
@@ -70,8 +82,9 @@ class HeldOut:
                     T = out["poses"][-1] if out["poses"] else b["T0"]
                     e1.append(add_s(T, b["T_gt"], b["points"], sym))
                     d.append(b["diameter"].float())
-                    flow, valid = gt_flow(depth0.float(), b["K"].float(), b["T0"].float(), b["T_gt"].float(),
-                                          b["visib"])
+                    flow, valid = gt_flow(
+                        depth0.float(), b["K"].float(), b["T0"].float(), b["T_gt"].float(), b["visib"]
+                    )
                     v = valid.float()
                     n = v.flatten(1).sum(1)
                     has = n > 0

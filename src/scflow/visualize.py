@@ -3,6 +3,7 @@
 All drawing is on uint8 (H,W,3) RGB numpy images; rendering goes through any `Renderer` that already
 holds the meshes (e.g. `Refiner.renderer` after a refinement).
 """
+
 from __future__ import annotations
 
 import os
@@ -29,8 +30,9 @@ def mask_contour(mask: np.ndarray, thickness: int = 2) -> np.ndarray:
     return out.astype(bool)
 
 
-def draw_contours(image: np.ndarray, masks: Sequence[np.ndarray], colors: Sequence[tuple[int, int, int]],
-                  thickness: int = 2) -> np.ndarray:
+def draw_contours(
+    image: np.ndarray, masks: Sequence[np.ndarray], colors: Sequence[tuple[int, int, int]], thickness: int = 2
+) -> np.ndarray:
     """Copy of image (H,W,3) uint8 with the contour of each (H,W) bool mask drawn in its colour (later on top)."""
     out = np.array(image, dtype=np.uint8, copy=True, order="C")
     for m, c in zip(masks, colors):
@@ -38,14 +40,15 @@ def draw_contours(image: np.ndarray, masks: Sequence[np.ndarray], colors: Sequen
     return out
 
 
-def render_masks(renderer, obj_ids: Sequence[int], poses: Tensor, K: Tensor, hw: tuple[int, int],
-                 chunk: int = 8) -> np.ndarray:
+def render_masks(
+    renderer, obj_ids: Sequence[int], poses: Tensor, K: Tensor, hw: tuple[int, int], chunk: int = 8
+) -> np.ndarray:
     """Silhouettes (B,H,W) bool of obj_ids at poses (B,4,4) with K (B,3,3) at image size hw, chunked."""
     poses = torch.as_tensor(poses, dtype=torch.float32)
     K = torch.as_tensor(K, dtype=torch.float32)
     out = []
     for i in range(0, len(obj_ids), chunk):
-        r = renderer.render(list(obj_ids[i:i + chunk]), poses[i:i + chunk], K[i:i + chunk], tuple(hw), xyz=False)
+        r = renderer.render(list(obj_ids[i : i + chunk]), poses[i : i + chunk], K[i : i + chunk], tuple(hw), xyz=False)
         out.append(r.mask.cpu().numpy())
     return np.concatenate(out) if out else np.zeros((0,) + tuple(hw), bool)
 
@@ -55,16 +58,23 @@ def _label(tile: np.ndarray, text: str) -> np.ndarray:
 
     tile = np.ascontiguousarray(tile)
     scale = max(0.3, tile.shape[0] / 256.0)
-    cv2.putText(tile, text, (3, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 0, 0), 3,
-                cv2.LINE_AA)
-    cv2.putText(tile, text, (3, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, WHITE, 1,
-                cv2.LINE_AA)
+    cv2.putText(tile, text, (3, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(tile, text, (3, int(14 * scale) + 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, WHITE, 1, cv2.LINE_AA)
     return tile
 
 
-def iteration_strip(renderer, image: np.ndarray, K: np.ndarray, obj_id: int, points: Tensor, T_init: Tensor,
-                    iter_poses: Sequence[Tensor], tile: int = 128, scale: float = 1.4,
-                    max_tiles: int = 9) -> np.ndarray:
+def iteration_strip(
+    renderer,
+    image: np.ndarray,
+    K: np.ndarray,
+    obj_id: int,
+    points: Tensor,
+    T_init: Tensor,
+    iter_poses: Sequence[Tensor],
+    tile: int = 128,
+    scale: float = 1.4,
+    max_tiles: int = 9,
+) -> np.ndarray:
     """One row (tile, tile*n, 3) uint8 like the paper's qualitative figures, all in the crop around the
     initial pose: the real crop with the initial contour (red), then for iterations k the render at pose k
     blended over the real crop with its contour (green), the last one labelled with its iteration.
@@ -101,15 +111,24 @@ def compose_figure(image: np.ndarray, strips: Sequence[np.ndarray], pad: int = 4
     canvas = np.full((H, W, 3), 255, dtype=np.uint8)
     y = 0
     for p in parts:
-        canvas[y:y + p.shape[0], :p.shape[1]] = p
+        canvas[y : y + p.shape[0], : p.shape[1]] = p
         y += p.shape[0] + pad
     return canvas
 
 
-def refinement_figure(renderer, image: np.ndarray, K: np.ndarray, obj_ids: Sequence[int], T_init: Tensor,
-                      T_refined: Tensor, iter_poses: Sequence[Tensor] | None = None,
-                      points: Sequence[Tensor] | None = None, max_strips: int = 3, tile: int = 128,
-                      thickness: int = 2) -> np.ndarray:
+def refinement_figure(
+    renderer,
+    image: np.ndarray,
+    K: np.ndarray,
+    obj_ids: Sequence[int],
+    T_init: Tensor,
+    T_refined: Tensor,
+    iter_poses: Sequence[Tensor] | None = None,
+    points: Sequence[Tensor] | None = None,
+    max_strips: int = 3,
+    tile: int = 128,
+    thickness: int = 2,
+) -> np.ndarray:
     """The image with every instance's contour at the initial pose (red) and the refined pose (green),
     plus (when iter_poses (list of (N,4,4)) and points (N of (P,3)) are given) one iteration strip for
     each of the first max_strips instances. image (H,W,3) uint8, K (3,3), T_init/T_refined (N,4,4)."""
@@ -124,8 +143,11 @@ def refinement_figure(renderer, image: np.ndarray, K: np.ndarray, obj_ids: Seque
     strips = []
     if iter_poses is not None and points is not None:
         for i in range(min(N, max_strips)):
-            strips.append(iteration_strip(renderer, image, K, obj_ids[i], points[i], T_init[i],
-                                          [p[i] for p in iter_poses], tile=tile))
+            strips.append(
+                iteration_strip(
+                    renderer, image, K, obj_ids[i], points[i], T_init[i], [p[i] for p in iter_poses], tile=tile
+                )
+            )
     return compose_figure(top, strips)
 
 

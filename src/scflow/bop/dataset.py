@@ -2,6 +2,7 @@
 
 File paths are built only from validated ids and fixed templates, and checked to stay inside the root,
 so a split name or id can never point outside the dataset."""
+
 from __future__ import annotations
 
 import os
@@ -15,8 +16,14 @@ import numpy as np
 from scflow.bop import images
 from scflow.bop.models import ModelInfo, load_models_info
 from scflow.bop.jsonio import load_json
-from scflow.bop.scene import (Target, load_scene_camera, load_scene_gt, load_scene_gt_info, load_test_targets,
-                              validate_camera)
+from scflow.bop.scene import (
+    Target,
+    load_scene_camera,
+    load_scene_gt,
+    load_scene_gt_info,
+    load_test_targets,
+    validate_camera,
+)
 from scflow.errors import BopFormatError, InputError
 
 PIXEL_CONVENTIONS = ("opencv", "corner")
@@ -51,8 +58,11 @@ def _convention_spec(value, where: str, error=InputError):
         return value
     if isinstance(value, dict) and all(isinstance(k, str) and v in PIXEL_CONVENTIONS for k, v in value.items()):
         return dict(value)
-    raise error(where, f"pixel_convention must be one of {', '.join(map(repr, PIXEL_CONVENTIONS))} or a "
-                       f"{{split name: convention}} mapping, got {value!r}")
+    raise error(
+        where,
+        f"pixel_convention must be one of {', '.join(map(repr, PIXEL_CONVENTIONS))} or a "
+        f"{{split name: convention}} mapping, got {value!r}",
+    )
 
 
 @dataclass
@@ -87,8 +97,12 @@ class BopDataset:
     the optional `scflow.json` in the root (`{"pixel_convention": ...}`, same values), else "opencv".
     `BopSplit.camera` returns K converted to OpenCV's convention, so every later stage uses that one."""
 
-    def __init__(self, root: str | os.PathLike, models_subdir: str = "models",
-                 pixel_convention: str | dict[str, str] | None = None):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        models_subdir: str = "models",
+        pixel_convention: str | dict[str, str] | None = None,
+    ):
         self.root = Path(os.path.abspath(root))
         if not self.root.is_dir():
             raise BopFormatError(str(self.root), "dataset folder not found")
@@ -107,7 +121,7 @@ class BopDataset:
             return {}
         data = load_json(p, keys_to_int=False)
         if not isinstance(data, dict):
-            raise BopFormatError(str(p), "must hold a JSON object such as {\"pixel_convention\": \"corner\"}")
+            raise BopFormatError(str(p), 'must hold a JSON object such as {"pixel_convention": "corner"}')
         unknown = sorted(set(data) - {"pixel_convention"})
         if unknown:
             raise BopFormatError(str(p), f"unknown key(s) {', '.join(map(repr, unknown))} (known: 'pixel_convention')")
@@ -134,8 +148,14 @@ class BopDataset:
         if not isinstance(data, dict) or "width" not in data or "height" not in data:
             return None
         w, h = data["width"], data["height"]
-        if isinstance(w, bool) or isinstance(h, bool) or not isinstance(w, int) or not isinstance(h, int) \
-                or w < 1 or h < 1:
+        if (
+            isinstance(w, bool)
+            or isinstance(h, bool)
+            or not isinstance(w, int)
+            or not isinstance(h, int)
+            or w < 1
+            or h < 1
+        ):
             raise BopFormatError(str(p), f"'width'/'height' must be positive integers, got {w!r}, {h!r}")
         return w, h
 
@@ -144,8 +164,11 @@ class BopDataset:
         return self.root / "test_targets_bop19.json"
 
     def split_names(self) -> list[str]:
-        return sorted(p.name for p in self.root.iterdir()
-                      if p.is_dir() and any(_SCENE_RE.match(c.name) for c in p.iterdir() if c.is_dir()))
+        return sorted(
+            p.name
+            for p in self.root.iterdir()
+            if p.is_dir() and any(_SCENE_RE.match(c.name) for c in p.iterdir() if c.is_dir())
+        )
 
     def split(self, name: str) -> "BopSplit":
         if not isinstance(name, str) or not _SPLIT_RE.match(name) or ".." in name:
@@ -228,12 +251,17 @@ class BopSplit:
         h, w = img.shape[:2]
         size = self.dataset.image_size
         if size is not None and (w, h) != size:
-            raise BopFormatError(str(path), f"image is {w}x{h} but {self.dataset.root / 'camera.json'} says "
-                                 f"{size[0]}x{size[1]}")
+            raise BopFormatError(
+                str(path), f"image is {w}x{h} but {self.dataset.root / 'camera.json'} says {size[0]}x{size[1]}"
+            )
         cams = self.scene_camera(scene_id)
         if int(im_id) in cams:
-            validate_camera(cams[int(im_id)]["cam_K"], w, h,
-                            f"{self.scene_dir(scene_id) / 'scene_camera.json'}: im {int(im_id)} (image {w}x{h})")
+            validate_camera(
+                cams[int(im_id)]["cam_K"],
+                w,
+                h,
+                f"{self.scene_dir(scene_id) / 'scene_camera.json'}: im {int(im_id)} (image {w}x{h})",
+            )
 
     def gt(self, scene_id: int, im_id: int) -> list[GtInstance]:
         insts = self._entry(self.scene_gt(scene_id), scene_id, im_id, "scene_gt.json")
@@ -243,8 +271,10 @@ class BopSplit:
         info = self._entry(self.scene_gt_info(scene_id), scene_id, im_id, "scene_gt_info.json")
         n_gt = len(self.scene_gt(scene_id).get(int(im_id), info)) if self.has_gt(scene_id) else len(info)
         if len(info) != n_gt:
-            raise BopFormatError(str(self.scene_dir(scene_id) / "scene_gt_info.json"),
-                                 f"image {im_id} has {len(info)} entries but scene_gt.json has {n_gt}")
+            raise BopFormatError(
+                str(self.scene_dir(scene_id) / "scene_gt_info.json"),
+                f"image {im_id} has {len(info)} entries but scene_gt.json has {n_gt}",
+            )
         return info
 
     def _find(self, scene_id: int, dirs, stem: str, exts) -> Path:
@@ -254,7 +284,9 @@ class BopSplit:
                 p = sdir / d / (stem + ext)
                 if p.is_file():
                     return p
-        tried = f" (also tried {', '.join(f'{d}/*{e}' for d in dirs for e in exts)})" if len(dirs) * len(exts) > 1 else ""
+        tried = (
+            f" (also tried {', '.join(f'{d}/*{e}' for d in dirs for e in exts)})" if len(dirs) * len(exts) > 1 else ""
+        )
         raise BopFormatError(str(sdir / dirs[0] / (stem + exts[0])), f"image file not found{tried}")
 
     def rgb_path(self, scene_id: int, im_id: int) -> Path:
@@ -272,8 +304,10 @@ class BopSplit:
         """(H,W) float32 mm (raw PNG values times the image's depth_scale)."""
         _, scale = self.camera(scene_id, im_id)
         if scale is None:
-            raise BopFormatError(f"{self.scene_dir(scene_id) / 'scene_camera.json'}: im {int(im_id)}",
-                                 "missing 'depth_scale' (needed to read the depth image)")
+            raise BopFormatError(
+                f"{self.scene_dir(scene_id) / 'scene_camera.json'}: im {int(im_id)}",
+                "missing 'depth_scale' (needed to read the depth image)",
+            )
         p = self._find(scene_id, ("depth",), f"{_check_id(im_id, 'image'):06d}", DEPTH_EXTS)
         depth = images.read_depth(p, scale)
         self._check_size(scene_id, im_id, depth, p)
@@ -301,8 +335,10 @@ class BopSplit:
         out = []
         for sid in self.scene_ids:
             if not self.has_gt(sid):
-                raise BopFormatError(str(self.scene_dir(sid) / "scene_gt.json"),
-                                     f"not found, and there is no {tpath.name} to list the targets")
+                raise BopFormatError(
+                    str(self.scene_dir(sid) / "scene_gt.json"),
+                    f"not found, and there is no {tpath.name} to list the targets",
+                )
             for im_id, insts in sorted(self.scene_gt(sid).items()):
                 counts: dict[int, int] = {}
                 for e in insts:

@@ -1,4 +1,5 @@
 """BOP images: rgb/gray (PNG/JPG), 16-bit depth PNG (or TIFF), 0/255 masks. Writers are atomic."""
+
 from __future__ import annotations
 
 import os

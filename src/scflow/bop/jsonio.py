@@ -1,4 +1,5 @@
 """BOP JSON files: loading with int keys, and saving in the toolkit's layout (one entry per line)."""
+
 from __future__ import annotations
 
 import json

@@ -1,5 +1,6 @@
 """BOP `models/`: models_info.json (diameter, 3D box, symmetries), the symmetry set used by the
 evaluation, and the object meshes `obj_XXXXXX.ply`."""
+
 from __future__ import annotations
 
 import math
@@ -36,7 +37,9 @@ class ModelInfo:
             for i, ax in enumerate("xyz"):
                 d[f"size_{ax}"] = float(self.size[i])
         if self.symmetries_discrete:
-            d["symmetries_discrete"] = [np.asarray(s, np.float64).reshape(16).tolist() for s in self.symmetries_discrete]
+            d["symmetries_discrete"] = [
+                np.asarray(s, np.float64).reshape(16).tolist() for s in self.symmetries_discrete
+            ]
         if self.symmetries_continuous:
             d["symmetries_continuous"] = [
                 {"axis": [float(a) for a in s["axis"]], "offset": [float(o) for o in s["offset"]]}

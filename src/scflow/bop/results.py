@@ -1,5 +1,6 @@
 """BOP19 results CSV: `scene_id,im_id,obj_id,score,R,t,time`, R row-major (9 numbers), t in mm (3 numbers),
 time in seconds per image (-1 = unknown). Reading checks every row; writing is atomic."""
+
 from __future__ import annotations
 
 import math
@@ -90,12 +91,18 @@ def parse_results_lines(lines: Iterable[str], name: str = "<results>") -> list[P
         check_rotation(R, where)
         first = times.setdefault((scene_id, im_id), (time, lineno))
         if abs(first[0] - time) > TIME_TOLERANCE_S:
-            raise BopFormatError(where, f"time {time:g} differs from {first[0]:g} on line {first[1]} for the same "
-                                 f"image (scene {scene_id}, im {im_id}): time is per image")
+            raise BopFormatError(
+                where,
+                f"time {time:g} differs from {first[0]:g} on line {first[1]} for the same "
+                f"image (scene {scene_id}, im {im_id}): time is per image",
+            )
         ests.append(PoseEstimate(scene_id, im_id, obj_id, float(score), R, t, float(time)))
     if ests and all(abs(e.t[2]) < METRES_MAX_Z for e in ests):
-        raise BopFormatError(name, f"every translation has |t_z| < {METRES_MAX_Z:g}: t looks like metres, "
-                             "BOP results need millimetres (multiply t by 1000)")
+        raise BopFormatError(
+            name,
+            f"every translation has |t_z| < {METRES_MAX_Z:g}: t looks like metres, "
+            "BOP results need millimetres (multiply t by 1000)",
+        )
     return ests
 
 
@@ -131,6 +138,7 @@ def write_results_csv(path: str | os.PathLike, estimates: Iterable[PoseEstimate]
         try:
             lines.append(format_estimate(e))
         except ValueError as err:  # NaN/inf: refuse to write a results file that no evaluator can use
-            raise InputError(str(path), f"estimate {i} (scene {e.scene_id}, im {e.im_id}, obj {e.obj_id}): "
-                             f"{err}") from None
+            raise InputError(
+                str(path), f"estimate {i} (scene {e.scene_id}, im {e.im_id}, obj {e.obj_id}): {err}"
+            ) from None
     write_text_atomic(path, "\n".join(lines) + "\n")

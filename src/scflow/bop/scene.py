@@ -2,6 +2,7 @@
 
 Loaders return dicts keyed by int image id; matrices as float64 numpy arrays (K (3,3), R (3,3), t (3,)).
 Every malformed entry raises BopFormatError naming the file, image id and field."""
+
 from __future__ import annotations
 
 import os
@@ -44,6 +45,7 @@ def _check_rotation(R: np.ndarray, where: str, what: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- camera
 
+
 def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
     """K (3,3) must be a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (so it is
     invertible); anything else (a zero last row, a transposed K) would project to nonsense."""
@@ -54,8 +56,11 @@ def check_intrinsics(K: np.ndarray, where: str) -> np.ndarray:
         raise BopFormatError(where, f"'cam_K' has non-positive focal lengths (fx {K[0, 0]:g}, fy {K[1, 1]:g})")
     tol = 1e-6 * max(abs(K[0, 0]), abs(K[1, 1]), 1.0)
     if abs(K[1, 0]) > tol or abs(K[2, 0]) > 1e-9 or abs(K[2, 1]) > 1e-9 or abs(K[2, 2] - 1.0) > 1e-9:
-        raise BopFormatError(where, "'cam_K' is not a pinhole matrix [fx s cx, 0 fy cy, 0 0 1] "
-                             f"(rows 2-3 are {K[1].tolist()}, {K[2].tolist()}): singular or transposed?")
+        raise BopFormatError(
+            where,
+            "'cam_K' is not a pinhole matrix [fx s cx, 0 fy cy, 0 0 1] "
+            f"(rows 2-3 are {K[1].tolist()}, {K[2].tolist()}): singular or transposed?",
+        )
     return K
 
 
@@ -70,8 +75,11 @@ def validate_camera(K: np.ndarray, width: int, height: int, where: str) -> None:
     K = check_intrinsics(K, where)
     cx, cy = float(K[0, 2]), float(K[1, 2])
     if not (0.0 <= cx < width and 0.0 <= cy < height) or abs(cx / width - 0.5) > 0.4:
-        raise BopFormatError(where, f"'cam_K' principal point ({cx:g}, {cy:g}) is outside or at the border of the "
-                             f"{width}x{height} image: K does not match the image size")
+        raise BopFormatError(
+            where,
+            f"'cam_K' principal point ({cx:g}, {cy:g}) is outside or at the border of the "
+            f"{width}x{height} image: K does not match the image size",
+        )
 
 
 def load_scene_camera(path: str | os.PathLike) -> dict[int, dict]:
@@ -120,6 +128,7 @@ def save_scene_camera(path: str | os.PathLike, cameras: dict[int, dict]) -> None
 
 # ---------------------------------------------------------------------------------------------- gt
 
+
 def _per_instance(path, parse) -> dict[int, list[dict]]:
     """A file keyed by image id whose values are lists of per-instance objects (scene_gt, scene_gt_info)
     -> {im_id: [parse(entry, where), ...]} (list index = gt_id); `where` names file, image and gt_id."""
@@ -144,8 +153,9 @@ def _parse_gt(e: dict, where: str) -> dict:
     R = numbers(e["cam_R_m2c"], 9, where, "cam_R_m2c").reshape(3, 3)
     _check_rotation(R, where, "cam_R_m2c")
     inst = dict(e)
-    inst.update(obj_id=_int(e["obj_id"], where, "obj_id"), cam_R_m2c=R,
-                cam_t_m2c=numbers(e["cam_t_m2c"], 3, where, "cam_t_m2c"))
+    inst.update(
+        obj_id=_int(e["obj_id"], where, "obj_id"), cam_R_m2c=R, cam_t_m2c=numbers(e["cam_t_m2c"], 3, where, "cam_t_m2c")
+    )
     return inst
 
 
@@ -210,6 +220,7 @@ def save_scene_gt_info(path: str | os.PathLike, gt_info: dict[int, list[dict]]) 
 
 # ---------------------------------------------------------------------------------------------- targets
 
+
 def load_test_targets(path: str | os.PathLike) -> list[Target]:
     data = load_json(path)
     if not isinstance(data, list):
@@ -231,5 +242,7 @@ def load_test_targets(path: str | os.PathLike) -> list[Target]:
 
 
 def save_test_targets(path: str | os.PathLike, targets: list[Target]) -> None:
-    save_json(path, [{"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id, "scene_id": t.scene_id}
-                     for t in targets])
+    save_json(
+        path,
+        [{"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id, "scene_id": t.scene_id} for t in targets],
+    )

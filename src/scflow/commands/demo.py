@@ -1,4 +1,5 @@
 """`scflow demo`: refine perturbed GT poses of the shipped demo split with the demo checkpoint."""
+
 from __future__ import annotations
 
 import argparse
@@ -13,9 +14,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default="demo", metavar="PATH|demo", help="checkpoint (default: the demo one)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial-pose noise (default 0)")
-    p.add_argument("--init-noise", default="detector", choices=("detector", "paper"), metavar="detector|paper",
-                   help="initial-pose noise: detector = Euler N(0,5 deg), x/y N(0,5 mm), z N(0,20 mm) "
-                        "(default); paper = the paper's training noise 15 deg / 15 / 15 / 50 mm")
+    p.add_argument(
+        "--init-noise",
+        default="detector",
+        choices=("detector", "paper"),
+        metavar="detector|paper",
+        help="initial-pose noise: detector = Euler N(0,5 deg), x/y N(0,5 mm), z N(0,20 mm) "
+        "(default); paper = the paper's training noise 15 deg / 15 / 15 / 50 mm",
+    )
     p.add_argument("--iters", type=int, default=None, help="iterations per cycle (default: the checkpoint's)")
     p.add_argument("--cycles", type=int, default=1, help="refinement cycles (default 1)")
     p.add_argument("--no-figures", action="store_true", help="skip the pictures")
@@ -35,8 +41,16 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
     if args.cycles < 1:
         raise InputError("--cycles", f"must be >= 1, got {args.cycles}")
-    run_demo(args.out, checkpoint=args.checkpoint, device=args.device, seed=args.seed, iters=args.iters,
-             cycles=args.cycles, figures=not args.no_figures, progress=not args.no_progress,
-             protocol=args.init_noise,
-             log=lambda msg: print(msg, file=sys.stderr if msg.startswith("warning") else sys.stdout))
+    run_demo(
+        args.out,
+        checkpoint=args.checkpoint,
+        device=args.device,
+        seed=args.seed,
+        iters=args.iters,
+        cycles=args.cycles,
+        figures=not args.no_figures,
+        progress=not args.no_progress,
+        protocol=args.init_noise,
+        log=lambda msg: print(msg, file=sys.stderr if msg.startswith("warning") else sys.stdout),
+    )
     return 0

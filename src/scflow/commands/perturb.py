@@ -5,6 +5,7 @@ One row per GT instance of the split (scene, image, GT order), the GT perturbed 
 15 / 15 / 50 mm), score 1, time -1, as a BOP19 results CSV to feed `scflow refine` or a baseline. The same
 dataset, protocol and seed always give the same file.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,9 +17,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DATASET_DIR", help="BOP dataset root (models/, SPLIT/*/scene_gt.json)")
     p.add_argument("--split", default="test", help="split folder name (default test)")
     p.add_argument("--out", required=True, metavar="INIT.csv", help="initial poses, BOP19 results CSV")
-    p.add_argument("--protocol", default="detector", choices=("detector", "paper"), metavar="detector|paper",
-                   help="noise: detector = Euler N(0,5 deg), x/y N(0,5 mm), z N(0,20 mm) (default); "
-                        "paper = the paper's training noise 15 deg / 15 / 15 / 50 mm")
+    p.add_argument(
+        "--protocol",
+        default="detector",
+        choices=("detector", "paper"),
+        metavar="detector|paper",
+        help="noise: detector = Euler N(0,5 deg), x/y N(0,5 mm), z N(0,20 mm) (default); "
+        "paper = the paper's training noise 15 deg / 15 / 15 / 50 mm",
+    )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
 
 

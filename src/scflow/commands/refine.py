@@ -6,6 +6,7 @@ value on every row of an image). Unusable initial poses (NaN, behind the camera,
 pixels) are passed through unchanged, one warning line each plus a summary count. The output CSV appears
 only when complete (atomic write); SIGINT/SIGTERM leave no partial output.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,8 +15,10 @@ from scflow.commands import add_threads_argument
 
 from scflow.commands import refine_image
 
-HELP = ("refine initial poses (BOP19 CSV from any method) on a BOP split; writes a BOP19 CSV (or: one image, "
-        "no BOP folder, with --image)")
+HELP = (
+    "refine initial poses (BOP19 CSV from any method) on a BOP split; writes a BOP19 CSV (or: one image, "
+    "no BOP folder, with --image)"
+)
 
 
 EPILOG = """Objects: a class-agnostic checkpoint (scflow train's default; the shipped demo refiner) has one
@@ -46,38 +49,72 @@ then rank 0 merges them into OUT.csv and removes them, e.g.
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.epilog = EPILOG
     p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.add_argument("dataset", metavar="DATASET_DIR", nargs="?",
-                   help="BOP dataset folder (needs models/ and SPLIT/*/rgb, SPLIT/*/scene_camera.json)")
+    p.add_argument(
+        "dataset",
+        metavar="DATASET_DIR",
+        nargs="?",
+        help="BOP dataset folder (needs models/ and SPLIT/*/rgb, SPLIT/*/scene_camera.json)",
+    )
     p.add_argument("--split", default=None, help="split folder name, e.g. test, test_primesense (default test)")
-    p.add_argument("--init", metavar="INIT.csv", help="initial poses, BOP19 results CSV (required unless --merge); "
-                   "with --image: INIT.json, R and t in mm, or HappyPose's TWO (quaternion xyzw, t in metres)")
-    p.add_argument("--out", required=True, metavar="OUT.csv", help="refined poses, BOP19 results CSV; with --image: "
-                   "OUT.json")
-    p.add_argument("--checkpoint", default="demo", metavar="PATH|demo",
-                   help="checkpoint stem/.json/run folder, or a shipped name (default demo); class-agnostic "
-                   "checkpoints refine any object id (see Objects below)")
+    p.add_argument(
+        "--init",
+        metavar="INIT.csv",
+        help="initial poses, BOP19 results CSV (required unless --merge); "
+        "with --image: INIT.json, R and t in mm, or HappyPose's TWO (quaternion xyzw, t in metres)",
+    )
+    p.add_argument(
+        "--out", required=True, metavar="OUT.csv", help="refined poses, BOP19 results CSV; with --image: OUT.json"
+    )
+    p.add_argument(
+        "--checkpoint",
+        default="demo",
+        metavar="PATH|demo",
+        help="checkpoint stem/.json/run folder, or a shipped name (default demo); class-agnostic "
+        "checkpoints refine any object id (see Objects below)",
+    )
     p.add_argument("--iters", type=int, default=None, help="iterations per cycle (default: the checkpoint's)")
     p.add_argument("--cycles", type=int, default=1, help="re-render at the refined pose and run again C times")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default auto)")
     p.add_argument("--batch-size", type=int, default=16, help="instances per network call (default 16)")
-    p.add_argument("--memory-mb", type=float, default=None,
-                   help="lower the batch size to fit this much memory per network call")
-    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"),
-                   help="network precision: fp32 (default), bf16 (CPUs with AMX/AVX512-BF16, or CUDA), "
-                   "fp16 (CUDA only); pose geometry stays float32")
+    p.add_argument(
+        "--memory-mb", type=float, default=None, help="lower the batch size to fit this much memory per network call"
+    )
+    p.add_argument(
+        "--precision",
+        default="fp32",
+        choices=("fp32", "bf16", "fp16"),
+        help="network precision: fp32 (default), bf16 (CPUs with AMX/AVX512-BF16, or CUDA), "
+        "fp16 (CUDA only); pose geometry stays float32",
+    )
     p.add_argument("--channels-last", action="store_true", help="NHWC convolutions (often faster on CPU)")
-    p.add_argument("--compile", action="store_true",
-                   help="torch.compile the recurrent update block (faster after a compile of seconds per batch "
-                        "shape; falls back to eager with a warning where no compiler toolchain is available)")
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the recurrent update block (faster after a compile of seconds per batch "
+        "shape; falls back to eager with a warning where no compiler toolchain is available)",
+    )
     p.add_argument("--models", default=None, metavar="DIR", help="models folder (default DATASET_DIR/models)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--shard", default=None, metavar="I/N|auto",
-                   help="refine only shard I of N (see below); auto = from torchrun's RANK/WORLD_SIZE (default)")
-    p.add_argument("--merge", nargs="+", default=None, metavar="SHARD.csv",
-                   help="do not refine: merge these shard CSVs into --out (checked against --init if given)")
+    p.add_argument(
+        "--shard",
+        default=None,
+        metavar="I/N|auto",
+        help="refine only shard I of N (see below); auto = from torchrun's RANK/WORLD_SIZE (default)",
+    )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="SHARD.csv",
+        help="do not refine: merge these shard CSVs into --out (checked against --init if given)",
+    )
     refine_image.add_arguments(p)  # --image --camera --mesh --viz: one image, no BOP folder
-    p.add_argument("--pixel-convention", choices=("opencv", "corner"), default=None,
-                   help="pixel convention of the dataset's K (default: its scflow.json, else opencv; docs/bop.md)")
+    p.add_argument(
+        "--pixel-convention",
+        choices=("opencv", "corner"),
+        default=None,
+        help="pixel convention of the dataset's K (default: its scflow.json, else opencv; docs/bop.md)",
+    )
     add_threads_argument(p)
 
 
@@ -125,31 +162,46 @@ def run(args: argparse.Namespace) -> int:
     models = Path(args.models) if args.models else Path(dataset.models_dir)
     if not models.is_dir():
         raise InputError(models, "models folder not found")
-    refiner = Refiner.from_checkpoint(args.checkpoint, meshes=models, device=sh.shard_device(args.device, spec),
-                                      iters=args.iters,
-                                      cycles=args.cycles, batch_size=args.batch_size,
-                                      memory_budget_mb=args.memory_mb,
-                                      precision=getattr(args, "precision", "fp32"),
-                                      channels_last=getattr(args, "channels_last", False),
-                                      compile=getattr(args, "compile", False))
+    refiner = Refiner.from_checkpoint(
+        args.checkpoint,
+        meshes=models,
+        device=sh.shard_device(args.device, spec),
+        iters=args.iters,
+        cycles=args.cycles,
+        batch_size=args.batch_size,
+        memory_budget_mb=args.memory_mb,
+        precision=getattr(args, "precision", "fp32"),
+        channels_last=getattr(args, "channels_last", False),
+        compile=getattr(args, "compile", False),
+    )
     mine = [estimates[r] for r in rows] if spec is not None else estimates
     novel = refiner.check_objects([e.obj_id for e in mine], warn=lambda m: print(m, file=sys.stderr))
     if novel:
-        print(f"note: checkpoint {args.checkpoint} was not trained on object(s) {novel}; it is class-agnostic, "
-              "so it refines them as novel objects", file=sys.stderr)
-    refined, summary = refine_estimates(refiner, split, mine, progress=not args.no_progress,
-                                        where=str(init), warn=sh.shard_warn(rows) if spec else None)
+        print(
+            f"note: checkpoint {args.checkpoint} was not trained on object(s) {novel}; it is class-agnostic, "
+            "so it refines them as novel objects",
+            file=sys.stderr,
+        )
+    refined, summary = refine_estimates(
+        refiner, split, mine, progress=not args.no_progress, where=str(init), warn=sh.shard_warn(rows) if spec else None
+    )
     write_results_csv(out_path, refined)
     merged = sh.finish_launched(args.out, spec, init) if spec is not None and spec.launched else None
     st = summary["stages_s"]
-    print(f"refined {summary['refined']} of {summary['instances']} instances in {summary['images']} images "
-          f"({summary['ms_per_object']:.1f} ms/object; crop {st['crop']:.2f} s, render {st['render']:.2f} s, "
-          f"network {st['network']:.2f} s) on {refiner.device}"
-          f"{f' ({threads} thread(s))' if refiner.device.type == 'cpu' else ''}"
-          f"{f' (shard {spec})' if spec else ''} -> {out_path}", file=sys.stderr)
+    print(
+        f"refined {summary['refined']} of {summary['instances']} instances in {summary['images']} images "
+        f"({summary['ms_per_object']:.1f} ms/object; crop {st['crop']:.2f} s, render {st['render']:.2f} s, "
+        f"network {st['network']:.2f} s) on {refiner.device}"
+        f"{f' ({threads} thread(s))' if refiner.device.type == 'cpu' else ''}"
+        f"{f' (shard {spec})' if spec else ''} -> {out_path}",
+        file=sys.stderr,
+    )
     if merged is not None:
         print(f"merged {merged} rows of {spec.count} shards -> {args.out}", file=sys.stderr)
     if summary["passed_through"]:
-        print(f"warning: {summary['passed_through']} instance(s) with unusable initial poses were passed "
-              "through unchanged (see the warnings above)", file=sys.stderr)
+        print(
+            f"warning: {summary['passed_through']} instance(s) with unusable initial poses were passed "
+            "through unchanged (see the warnings above)",
+            file=sys.stderr,
+        )
     return 0

@@ -3,6 +3,7 @@
 `commands/refine.py` adds these arguments (`add_arguments`) and hands over to `run` when --image (or any
 other option of this mode) is given. Every input is checked before the network runs and both outputs are
 written only when everything is done (atomically: nothing half-written)."""
+
 from __future__ import annotations
 
 import argparse
@@ -27,15 +28,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of this mode, as a group of `scflow refine`'s parser (--init, --out, --checkpoint,
     --iters, --cycles, --device, --batch-size, --memory-mb, --precision, ... are refine's own)."""
     g = p.add_argument_group("one image, no BOP folder (see the end of this help)")
-    g.add_argument("--image", metavar="IMG", default=None,
-                   help="refine the objects of this one image (PNG/JPG); --init/--out are then JSON files")
-    g.add_argument("--camera", metavar="CAM", default=None,
-                   help="with --image: camera JSON ({\"K\": 3x3, \"resolution\": [H, W]}) or 'fx,fy,cx,cy'")
-    g.add_argument("--mesh", metavar="[LABEL=]PATH", action="append", default=None,
-                   help="with --image: an object's mesh in mm (repeat per object; label = file stem by default)")
-    g.add_argument("--viz", metavar="OVERLAY.png", default=None,
-                   help="with --image: also write the image with contours at the initial (red) and refined "
-                        "(green) poses")
+    g.add_argument(
+        "--image",
+        metavar="IMG",
+        default=None,
+        help="refine the objects of this one image (PNG/JPG); --init/--out are then JSON files",
+    )
+    g.add_argument(
+        "--camera",
+        metavar="CAM",
+        default=None,
+        help='with --image: camera JSON ({"K": 3x3, "resolution": [H, W]}) or \'fx,fy,cx,cy\'',
+    )
+    g.add_argument(
+        "--mesh",
+        metavar="[LABEL=]PATH",
+        action="append",
+        default=None,
+        help="with --image: an object's mesh in mm (repeat per object; label = file stem by default)",
+    )
+    g.add_argument(
+        "--viz",
+        metavar="OVERLAY.png",
+        default=None,
+        help="with --image: also write the image with contours at the initial (red) and refined (green) poses",
+    )
     p.epilog = (p.epilog or "") + "\n" + EPILOG
 
 
@@ -51,13 +68,18 @@ def _refuse_bop_options(args: argparse.Namespace) -> None:
         given = [f"--{k}" for k in ("camera", "mesh", "viz") if getattr(args, k, None) is not None]
         raise InputError(" ".join(given), "only with --image IMG (refining one image without a BOP folder)")
     if args.dataset is not None:
-        raise InputError(args.dataset, "DATASET_DIR cannot be combined with --image (one image, no BOP folder): "
-                         "give one or the other")
+        raise InputError(
+            args.dataset,
+            "DATASET_DIR cannot be combined with --image (one image, no BOP folder): give one or the other",
+        )
     for name in ("split", "models", "shard", "merge"):
         if getattr(args, name, None) is not None:
             raise InputError(f"--{name}", "does not apply to --image (one image, no BOP folder)")
-    missing = [f"--{k} {m}" for k, m in (("camera", "CAM"), ("mesh", "[LABEL=]PATH"), ("init", "INIT.json"))
-               if getattr(args, k, None) is None]
+    missing = [
+        f"--{k} {m}"
+        for k, m in (("camera", "CAM"), ("mesh", "[LABEL=]PATH"), ("init", "INIT.json"))
+        if getattr(args, k, None) is None
+    ]
     if missing:
         raise InputError("--image", f"also needs {', '.join(missing)}")
 
@@ -94,10 +116,18 @@ def run(args: argparse.Namespace) -> int:
     meshes = si.load_meshes(args.mesh)
     initial = si.load_initial_poses(args.init, list(meshes))
     t0 = time.perf_counter()
-    refiner, ids = si.make_refiner(args.checkpoint, meshes, device=args.device, iters=args.iters,
-                                   cycles=args.cycles, batch_size=args.batch_size, memory_budget_mb=args.memory_mb,
-                                   precision=args.precision, channels_last=args.channels_last,
-                                   compile=args.compile)
+    refiner, ids = si.make_refiner(
+        args.checkpoint,
+        meshes,
+        device=args.device,
+        iters=args.iters,
+        cycles=args.cycles,
+        batch_size=args.batch_size,
+        memory_budget_mb=args.memory_mb,
+        precision=args.precision,
+        channels_last=args.channels_last,
+        compile=args.compile,
+    )
     results = si.refine_image(image, K, meshes, initial, refiner=refiner, ids=ids)
     seconds = time.perf_counter() - t0
     picture = si.overlay(refiner.renderer, image, K, ids, results) if viz is not None else None
@@ -110,6 +140,9 @@ def run(args: argparse.Namespace) -> int:
         if r["status"] != "refined":
             print(f"warning: {args.init}: entry {j + 1} ('{r['label']}'): {r['status']}", file=sys.stderr)
     n_ok = sum(r["status"] == "refined" for r in results)
-    print(f"refined {n_ok} of {len(results)} objects of {Path(args.image).name} in {seconds:.2f} s on "
-          f"{refiner.device} -> {out}" + (f", {viz}" if viz is not None else ""), file=sys.stderr)
+    print(
+        f"refined {n_ok} of {len(results)} objects of {Path(args.image).name} in {seconds:.2f} s on "
+        f"{refiner.device} -> {out}" + (f", {viz}" if viz is not None else ""),
+        file=sys.stderr,
+    )
     return 0

@@ -7,6 +7,7 @@ of its object, the toolkit's pre-checks, VSD on depth rendered at the full image
 (all poses of one image in one render call). The per-target rows (ERRORS.csv, re/te medians, AUC) pair each
 target with one estimate of its own (`bop19.pair_targets`, see `_error_rows`).
 """
+
 from __future__ import annotations
 
 import math
@@ -15,13 +16,14 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
 from scflow.errors import BopFormatError, InputError, MeshError
 from scflow.eval import bop19, metrics as M
 from scflow.eval.report import ErrorRow, build_report, format_table, write_errors_csv, write_plots, write_report_json
+
 
 def read_ply_vertices(path: str | os.PathLike) -> np.ndarray:
     """(N,3) float64 vertex positions of a PLY exactly as the toolkit's `inout.load_ply` reads them (ASCII
@@ -119,8 +121,8 @@ def _render_depths(renderer, obj_ids: list[int], poses: list[np.ndarray], K: np.
 
     out = []
     for a in range(0, len(obj_ids), chunk):
-        ids = obj_ids[a:a + chunk]
-        P = torch.as_tensor(np.stack(poses[a:a + chunk]), dtype=torch.float32)
+        ids = obj_ids[a : a + chunk]
+        P = torch.as_tensor(np.stack(poses[a : a + chunk]), dtype=torch.float32)
         Kb = torch.as_tensor(np.repeat(K[None], len(ids), 0), dtype=torch.float32)
         out += list(renderer.render(ids, P, Kb, size, xyz=False).depth.cpu().numpy())
     return out
@@ -165,8 +167,13 @@ def _vsd_image(renderer, depth_test, K, pairs, models, delta) -> dict:
     return out
 
 
-def load_object_models(models_dir: Path, infos: dict, obj_ids: Iterable[int], symmetric_obj_ids=None,
-                       max_sym_disc_step: float = bop19.MAX_SYM_DISC_STEP) -> dict[int, ObjectModel]:
+def load_object_models(
+    models_dir: Path,
+    infos: dict,
+    obj_ids: Iterable[int],
+    symmetric_obj_ids=None,
+    max_sym_disc_step: float = bop19.MAX_SYM_DISC_STEP,
+) -> dict[int, ObjectModel]:
     from scflow.bop.models import is_symmetric, model_path, symmetry_transformations
 
     out = {}
@@ -178,35 +185,38 @@ def load_object_models(models_dir: Path, infos: dict, obj_ids: Iterable[int], sy
         sym = is_symmetric(info) if symmetric_obj_ids is None else o in set(symmetric_obj_ids)
         pts = read_ply_vertices(p)
         syms = M.stack_symmetries(symmetry_transformations(info, max_sym_disc_step))
-        out[o] = ObjectModel(pts, syms, float(info.diameter), bool(sym), M.probe_indices(pts) if len(syms) > 8 else None)
+        out[o] = ObjectModel(
+            pts, syms, float(info.diameter), bool(sym), M.probe_indices(pts) if len(syms) > 8 else None
+        )
     return out
 
 
-def evaluate_detailed(dataset_root: str | os.PathLike, split: str = "test", estimates=None, *,
-                      vsd: bool | str = "auto", renderer=None, render_backend: str = "auto", device: str = "cpu",
-                      vsd_delta: float | None = None, symmetric_obj_ids: Sequence[int] | None = None,
-                      models_subdir: str | None = None, targets=None, progress: bool = False) -> EvalResult:
+def evaluate_detailed(
+    dataset_root: str | os.PathLike,
+    split: str = "test",
+    estimates=None,
+    *,
+    vsd: bool | str = "auto",
+    renderer=None,
+    render_backend: str = "auto",
+    device: str = "cpu",
+    vsd_delta: float | None = None,
+    symmetric_obj_ids: Sequence[int] | None = None,
+    models_subdir: str | None = None,
+    targets=None,
+    progress: bool = False,
+) -> EvalResult:
     """Evaluate `estimates` (a results CSV path or a list of PoseEstimate) on a BOP split.
 
     vsd: True, False or "auto" (computed when the first target image has a depth file). renderer: an
     existing Renderer (meshes are added), else one is created with `render_backend`/`device`."""
     from scflow.bop.dataset import BopDataset
-    from scflow.bop.results import read_results_csv
 
     root = Path(dataset_root)
     ds = BopDataset(root, models_subdir=models_subdir or _eval_models_subdir(Path(os.path.abspath(root))))
     sp = ds.split(split)
     infos = ds.models_info
-    if estimates is None:
-        raise InputError("estimates", "no estimates given (a results CSV path or a list of PoseEstimate)")
-    if isinstance(estimates, (str, os.PathLike)):
-        rpath = Path(estimates)
-        ests = read_results_csv(rpath)
-        lines = _result_lines(rpath)
-        where_of = lambda i: f"{rpath}:{lines[i] if i < len(lines) else '?'}"  # noqa: E731
-    else:
-        ests = list(estimates)
-        where_of = lambda i: f"estimate {i} (scene {ests[i].scene_id}, im {ests[i].im_id}, obj {ests[i].obj_id})"  # noqa: E731
+    ests, where_of = _read_estimates(estimates)
     _check_estimates(ests, sp, infos, where_of)
 
     targets_org = bop19.organize_targets(sp.targets() if targets is None else targets)
@@ -214,23 +224,18 @@ def evaluate_detailed(dataset_root: str | os.PathLike, split: str = "test", esti
     for (s, i), objs in targets_org.items():
         for o in objs:
             if o not in infos:
-                raise BopFormatError(str(tpath), f"target object {o} (scene {s}, im {i}) has no entry in models_info.json")
-    models = load_object_models(ds.models_dir, infos, {o for objs in targets_org.values() for o in objs},
-                                symmetric_obj_ids)
+                raise BopFormatError(
+                    str(tpath), f"target object {o} (scene {s}, im {i}) has no entry in models_info.json"
+                )
+    models = load_object_models(
+        ds.models_dir, infos, {o for objs in targets_org.values() for o in objs}, symmetric_obj_ids
+    )
     by_key: dict[tuple[int, int, int], list[int]] = {}
     for i, e in enumerate(ests):
         by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(i)
 
     if vsd == "auto":
-        vsd = False
-        if targets_org:
-            s0, i0 = next(iter(targets_org))
-            try:
-                sp.depth(s0, i0)
-                vsd = True
-            except BopFormatError as err:
-                warnings.warn(f"no usable depth images, VSD (and hence AR) is not computed: {err}", RuntimeWarning,
-                              stacklevel=2)
+        vsd = _depth_available(sp, targets_org)
     delta = vsd_delta if vsd_delta is not None else (5.0 if root.resolve().name == "itodd" else bop19.VSD_DELTA_MM)
     if vsd and renderer is None:
         from scflow.render import create_renderer
@@ -263,29 +268,11 @@ def evaluate_detailed(dataset_root: str | os.PathLike, split: str = "test", esti
         width = _image_width(ds.root, sp, scene_id, im_id, width_cache)
         img_groups, vsd_pairs = [], []
         for obj_id, inst_count in im_targets.items():
-            mdl = models[obj_id]
             cand = by_key.get((scene_id, im_id, obj_id), [])
-            top = [cand[j] for j in bop19.top_estimates([ests[c].score for c in cand], inst_count)]
-            gt_ids = [g for g, o in enumerate(gt_obj) if o == obj_id]
-            E, G = len(top), len(gt_ids)
-            err = {k: np.zeros((E, G, n)) for k, n in (("ad", 1), ("mssd", 1), ("mspd", 1), ("rete", 2), ("vsd", 10))}
-            raw = {}
-            for a, ei in enumerate(top):
-                e = ests[ei]
-                for b, g in enumerate(gt_ids):
-                    gt = gts[g]
-                    r = _raw_errors(e.R, e.t, gt.R, gt.t, K, mdl)
-                    raw[(a, b)] = r
-                    overlap = M.spheres_overlap(e.t, gt.t, mdl.diameter)
-                    err["ad"][a, b, 0] = (r["ad"] if overlap else math.inf) / mdl.diameter
-                    err["mssd"][a, b, 0] = (r["mssd"] if overlap else math.inf) / mdl.diameter
-                    err["mspd"][a, b, 0] = (640.0 / width) * r["mspd"]
-                    err["rete"][a, b] = (r["re"], r["te"])
-                    if vsd:
-                        vsd_pairs.append(((len(img_groups), a, b), obj_id, (e.R, e.t), (gt.R, gt.t)))
-            grp = bop19.TargetGroup(scene_id, im_id, obj_id, inst_count, gt_ids,
-                                    np.array([valid[g] for g in gt_ids], dtype=bool), est_ids=top,
-                                    scores=np.array([ests[c].score for c in top], dtype=np.float64), errors=err)
+            grp, raw, pairs = _target_group(
+                scene_id, im_id, obj_id, inst_count, cand, ests, gts, valid, K, models[obj_id], width, vsd
+            )
+            vsd_pairs += [((len(img_groups), a, b), *rest) for (a, b), *rest in pairs]
             img_groups.append(grp)
             raw_of[id(grp)] = raw
         if vsd and vsd_pairs:
@@ -298,25 +285,103 @@ def evaluate_detailed(dataset_root: str | os.PathLike, split: str = "test", esti
     rows.sort(key=lambda r: (r.scene_id, r.im_id, r.gt_id))
     ar = bop19.average_recalls(groups, with_vsd=bool(vsd))
     meta = {
-        "dataset": str(ds.root), "split": sp.name, "models": ds.models_dir.name, "n_estimates": len(ests),
-        "vsd": bool(vsd), "vsd_delta_mm": delta if vsd else None,
+        "dataset": str(ds.root),
+        "split": sp.name,
+        "models": ds.models_dir.name,
+        "n_estimates": len(ests),
+        "vsd": bool(vsd),
+        "vsd_delta_mm": delta if vsd else None,
         "symmetric_obj_ids": sorted(o for o, m in models.items() if m.symmetric),
-        "add_rule": "BOP greedy matching on error 'ad' (ADD-S if symmetric), e/d < k strict; accuracy = matched/n_targets",
+        "add_rule": "BOP greedy matching on error 'ad' (ADD-S if symmetric), e/d < k strict; "
+        "accuracy = matched/n_targets",
         "auc_rule": "exact integral over 0-100 mm of fraction(ADD(-S) < th) of the ERRORS.csv estimate, normalised",
-        "pairing_rule": ("per-target rows (ERRORS.csv, re/te medians, AUC): the estimate the BOP matching on ADD(-S) "
-                         "at 0.1d assigns, else a leftover estimate (descending score, lowest raw ADD(-S)), one per "
-                         "target, else unmatched (no errors, not in the medians, n_unmatched)"),
+        "pairing_rule": (
+            "per-target rows (ERRORS.csv, re/te medians, AUC): the estimate the BOP matching on ADD(-S) "
+            "at 0.1d assigns, else a leftover estimate (descending score, lowest raw ADD(-S)), one per "
+            "target, else unmatched (no errors, not in the medians, n_unmatched)"
+        ),
         "overall_rule": "add_*, auc_*, acc_5deg_5cm: mean over objects; ar_*: BOP recalls over all targets",
     }
     return EvalResult(build_report(groups, rows, ar, meta), rows, groups)
 
 
+def _read_estimates(estimates) -> tuple[list, Callable[[int], str]]:
+    """A results CSV path or a list of PoseEstimate -> (estimates, where_of(i): where estimate i came from)."""
+    from scflow.bop.results import read_results_csv
+
+    if estimates is None:
+        raise InputError("estimates", "no estimates given (a results CSV path or a list of PoseEstimate)")
+    if isinstance(estimates, (str, os.PathLike)):
+        rpath = Path(estimates)
+        ests = read_results_csv(rpath)
+        lines = _result_lines(rpath)
+        return ests, lambda i: f"{rpath}:{lines[i] if i < len(lines) else '?'}"
+    ests = list(estimates)
+    return ests, lambda i: f"estimate {i} (scene {ests[i].scene_id}, im {ests[i].im_id}, obj {ests[i].obj_id})"
+
+
+def _depth_available(sp, targets_org: dict) -> bool:
+    """vsd="auto": VSD is computed when the first target image has a usable depth file (else a warning)."""
+    if not targets_org:
+        return False
+    s0, i0 = next(iter(targets_org))
+    try:
+        sp.depth(s0, i0)
+        return True
+    except BopFormatError as err:
+        warnings.warn(
+            f"no usable depth images, VSD (and hence AR) is not computed: {err}", RuntimeWarning, stacklevel=3
+        )
+        return False
+
+
+def _target_group(scene_id, im_id, obj_id, inst_count, cand, ests, gts, valid, K, mdl, width, vsd):
+    """One object's targets in one image against its top-scored estimates -> (bop19.TargetGroup with the
+    ad / mssd / mspd / re,te errors of every (estimate, GT) pair, {(a, b): raw errors}, the (a, b) pairs that
+    need VSD with (obj_id, estimate pose, GT pose))."""
+    top = [cand[j] for j in bop19.top_estimates([ests[c].score for c in cand], inst_count)]
+    gt_ids = [g for g, gt in enumerate(gts) if gt.obj_id == obj_id]
+    E, G = len(top), len(gt_ids)
+    err = {k: np.zeros((E, G, n)) for k, n in (("ad", 1), ("mssd", 1), ("mspd", 1), ("rete", 2), ("vsd", 10))}
+    raw, pairs = {}, []
+    for a, ei in enumerate(top):
+        e = ests[ei]
+        for b, g in enumerate(gt_ids):
+            gt = gts[g]
+            r = _raw_errors(e.R, e.t, gt.R, gt.t, K, mdl)
+            raw[(a, b)] = r
+            overlap = M.spheres_overlap(e.t, gt.t, mdl.diameter)
+            err["ad"][a, b, 0] = (r["ad"] if overlap else math.inf) / mdl.diameter
+            err["mssd"][a, b, 0] = (r["mssd"] if overlap else math.inf) / mdl.diameter
+            err["mspd"][a, b, 0] = (640.0 / width) * r["mspd"]
+            err["rete"][a, b] = (r["re"], r["te"])
+            if vsd:
+                pairs.append(((a, b), obj_id, (e.R, e.t), (gt.R, gt.t)))
+    grp = bop19.TargetGroup(
+        scene_id,
+        im_id,
+        obj_id,
+        inst_count,
+        gt_ids,
+        np.array([valid[g] for g in gt_ids], dtype=bool),
+        est_ids=top,
+        scores=np.array([ests[c].score for c in top], dtype=np.float64),
+        errors=err,
+    )
+    return grp, raw, pairs
+
+
 def _raw_errors(R_e, t_e, R_g, t_g, K, mdl: ObjectModel) -> dict[str, float]:
     pts = mdl.pts
-    d = {"add": M.add(R_e, t_e, R_g, t_g, pts), "adds": M.adi(R_e, t_e, R_g, t_g, pts),
-         "re": M.re(R_e, R_g), "te": M.te(t_e, t_g), "proj": M.proj(R_e, t_e, R_g, t_g, K, pts),
-         "mssd": M.mssd(R_e, t_e, R_g, t_g, pts, mdl.syms, mdl.probe),
-         "mspd": M.mspd(R_e, t_e, R_g, t_g, K, pts, mdl.syms, mdl.probe)}
+    d = {
+        "add": M.add(R_e, t_e, R_g, t_g, pts),
+        "adds": M.adi(R_e, t_e, R_g, t_g, pts),
+        "re": M.re(R_e, R_g),
+        "te": M.te(t_e, t_g),
+        "proj": M.proj(R_e, t_e, R_g, t_g, K, pts),
+        "mssd": M.mssd(R_e, t_e, R_g, t_g, pts, mdl.syms, mdl.probe),
+        "mspd": M.mspd(R_e, t_e, R_g, t_g, K, pts, mdl.syms, mdl.probe),
+    }
     d["ad"] = d["adds"] if mdl.symmetric else d["add"]
     return d
 
@@ -339,14 +404,25 @@ def _error_rows(grp: bop19.TargetGroup, raw: dict) -> list[ErrorRow]:
         if a < 0:
             out.append(ErrorRow(grp.scene_id, grp.im_id, grp.obj_id, g, None))
             continue
-        out.append(ErrorRow(grp.scene_id, grp.im_id, grp.obj_id, g, raw[(a, b)], matched=bool(hit[b]),
-                            est_id=int(grp.est_ids[a])))
+        out.append(
+            ErrorRow(
+                grp.scene_id, grp.im_id, grp.obj_id, g, raw[(a, b)], matched=bool(hit[b]), est_id=int(grp.est_ids[a])
+            )
+        )
     return out
 
 
-def evaluate(dataset_root: str | os.PathLike, split: str = "test", estimates=None, *,
-             out_json: str | os.PathLike | None = None, errors_csv: str | os.PathLike | None = None,
-             plots_dir: str | os.PathLike | None = None, print_table: bool = False, **kwargs) -> dict:
+def evaluate(
+    dataset_root: str | os.PathLike,
+    split: str = "test",
+    estimates=None,
+    *,
+    out_json: str | os.PathLike | None = None,
+    errors_csv: str | os.PathLike | None = None,
+    plots_dir: str | os.PathLike | None = None,
+    print_table: bool = False,
+    **kwargs,
+) -> dict:
     """Evaluate and return the report dict ({"overall", "per_object", "meta"}); optionally write
     REPORT.json, ERRORS.csv and plots, and print the table. kwargs go to `evaluate_detailed`."""
     res = evaluate_detailed(dataset_root, split, estimates, **kwargs)

@@ -14,6 +14,7 @@ Each rule follows the BOP toolkit (docs/bop.md gives the file each comes from):
 Pure numpy; no I/O. Errors arrive already normalised (divided by the diameter for ad/mssd, times
 640 / image width for mspd), as `eval_calc_scores.py` does before thresholding.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -64,8 +65,9 @@ def organize_targets(targets: Iterable) -> dict[tuple[int, int], dict[int, int]]
     return out
 
 
-def valid_gt_mask(gt_obj_ids: Sequence[int], visib_fracts: Sequence[float] | None,
-                  inst_counts: Mapping[int, int]) -> list[bool]:
+def valid_gt_mask(
+    gt_obj_ids: Sequence[int], visib_fracts: Sequence[float] | None, inst_counts: Mapping[int, int]
+) -> list[bool]:
     """Valid GTs of one image: the `inst_counts[obj]` most visible instances of each target object.
 
     Stable descending sort by visib_fract (ties keep gt_id order). `visib_fracts` may be None only when
@@ -90,7 +92,7 @@ def valid_gt_mask(gt_obj_ids: Sequence[int], visib_fracts: Sequence[float] | Non
 def top_estimates(scores: Sequence[float], n_top: int) -> list[int]:
     """Indices of the `n_top` highest scores, descending, ties in input order (Python's stable sort)."""
     order = sorted(range(len(scores)), key=lambda i: scores[i], reverse=True)
-    return order[:max(0, int(n_top))]
+    return order[: max(0, int(n_top))]
 
 
 def match_group(errors: np.ndarray, thresholds: Sequence[float], gt_valid: Sequence[bool]) -> np.ndarray:
@@ -137,8 +139,7 @@ class Score:
         return 0.0 if n == 0 else self.obj_tp.get(obj_id, 0) / float(n)
 
 
-def score(groups: Sequence[TargetGroup], key: str, thresholds: Sequence[float],
-          elems: slice | None = None) -> Score:
+def score(groups: Sequence[TargetGroup], key: str, thresholds: Sequence[float], elems: slice | None = None) -> Score:
     """Greedy-match every group on error `key` (its elements `elems`) with `thresholds` and count."""
     tp = n = 0
     obj_tp: dict[int, int] = {}

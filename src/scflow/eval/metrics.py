@@ -8,6 +8,7 @@ makes MSSD/MSPD with 315 discretised continuous symmetries a few ms on 1,000 ver
 Symmetry sets come from `scflow.bop.models.symmetry_transformations` (list of {"R" (3,3), "t" (3,1)});
 `stack_symmetries` turns them into arrays once per object.
 """
+
 from __future__ import annotations
 
 import math
@@ -146,7 +147,7 @@ def _min_of_max(sq, S: int, N: int, probe: np.ndarray | None) -> float:
     i = 0
     batch = 8
     while i < S and lower[order[i]] < best:
-        cand = order[i:i + batch]
+        cand = order[i : i + batch]
         cand = np.sort(cand[lower[cand] < best])
         best = min(best, float(sq(cand, every).max(axis=1).min()))
         i += batch
@@ -250,8 +251,16 @@ def visib_mask(d_test: np.ndarray, d_model: np.ndarray, delta: float) -> np.ndar
     return np.logical_and(np.logical_or(d_diff <= delta, d_test == 0), d_model > 0)
 
 
-def vsd_from_dist(dist_test, dist_est, dist_gt, delta: float, taus: Sequence[float], diameter: float,
-                  normalized_by_diameter: bool = True, cost_type: str = "step") -> list[float]:
+def vsd_from_dist(
+    dist_test,
+    dist_est,
+    dist_gt,
+    delta: float,
+    taus: Sequence[float],
+    diameter: float,
+    normalized_by_diameter: bool = True,
+    cost_type: str = "step",
+) -> list[float]:
     """VSD (one value per tau) from distance images (H,W), exactly `pose_error.vsd` after rendering."""
     visib_gt = visib_mask(dist_test, dist_gt, delta)
     visib_est = np.logical_or(visib_mask(dist_test, dist_est, delta), np.logical_and(visib_gt, dist_est > 0))
@@ -277,9 +286,26 @@ def vsd_from_dist(dist_test, dist_est, dist_gt, delta: float, taus: Sequence[flo
     return out
 
 
-def vsd(depth_test, depth_est, depth_gt, K, delta: float, taus: Sequence[float], diameter: float,
-        normalized_by_diameter: bool = True, cost_type: str = "step") -> list[float]:
+def vsd(
+    depth_test,
+    depth_est,
+    depth_gt,
+    K,
+    delta: float,
+    taus: Sequence[float],
+    diameter: float,
+    normalized_by_diameter: bool = True,
+    cost_type: str = "step",
+) -> list[float]:
     """VSD from depth images (H,W) mm: the test depth and the depths rendered at the estimated and GT
     poses (full image, same K). Converts each to a distance image first, as the toolkit."""
-    return vsd_from_dist(depth_to_dist(depth_test, K), depth_to_dist(depth_est, K), depth_to_dist(depth_gt, K),
-                         delta, taus, diameter, normalized_by_diameter, cost_type)
+    return vsd_from_dist(
+        depth_to_dist(depth_test, K),
+        depth_to_dist(depth_est, K),
+        depth_to_dist(depth_gt, K),
+        delta,
+        taus,
+        diameter,
+        normalized_by_diameter,
+        cost_type,
+    )

@@ -14,6 +14,7 @@ Choices (documented for users in `scflow eval --help` and the report's "meta"):
   computed exactly: mean over targets of max(0, 100 - e) / 100. (The PoseCNN "VOCap" variant takes the
   accuracy at the right end of each step and is larger by at most (largest e below 100) / (100 n).)
 """
+
 from __future__ import annotations
 
 import math
@@ -88,8 +89,9 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def build_report(groups: Sequence[bop19.TargetGroup], rows: Sequence[ErrorRow], ar: bop19.AverageRecalls,
-                 meta: dict) -> dict:
+def build_report(
+    groups: Sequence[bop19.TargetGroup], rows: Sequence[ErrorRow], ar: bop19.AverageRecalls, meta: dict
+) -> dict:
     """{"overall": {...}, "per_object": {"<obj_id>": {...}}, "meta": meta}; all accuracies in [0, 1]."""
     add_scores = {name: bop19.score(groups, "ad", [k]) for name, k in bop19.ADD_THRESHOLDS.items()}
     rete = bop19.score(groups, "rete", [5.0, 50.0])
@@ -102,24 +104,37 @@ def build_report(groups: Sequence[bop19.TargetGroup], rows: Sequence[ErrorRow], 
         adsv = [r.errors["adds"] if r.errors is not None else math.inf for r in orows]
         d = {f"add_{name}": s.obj_recall(o) for name, s in add_scores.items()}
         d.update(
-            auc_add=auc(ad), auc_adds=auc(adsv), auc_add_vocap=auc_vocap(ad),
+            auc_add=auc(ad),
+            auc_adds=auc(adsv),
+            auc_add_vocap=auc_vocap(ad),
             ar_vsd=None if ar.obj_ar_vsd is None else ar.obj_ar_vsd[o],
-            ar_mssd=ar.obj_ar_mssd[o], ar_mspd=ar.obj_ar_mspd[o], ar=ar.obj_ar(o),
+            ar_mssd=ar.obj_ar_mssd[o],
+            ar_mspd=ar.obj_ar_mspd[o],
+            ar=ar.obj_ar(o),
             acc_5deg_5cm=rete.obj_recall(o),
-            re_median_deg=_median([e["re"] for e in est]), te_median_mm=_median([e["te"] for e in est]),
-            n_targets=add_scores["0.1d"].obj_n[o], n_with_estimate=len(est), n_unmatched=len(orows) - len(est),
+            re_median_deg=_median([e["re"] for e in est]),
+            te_median_mm=_median([e["te"] for e in est]),
+            n_targets=add_scores["0.1d"].obj_n[o],
+            n_with_estimate=len(est),
+            n_unmatched=len(orows) - len(est),
         )
         per_object[str(o)] = d
     objs = list(per_object.values())
     est_all = [r.errors for r in rows if r.errors is not None]
     overall = {f"add_{name}": _mean([d[f"add_{name}"] for d in objs]) for name in bop19.ADD_THRESHOLDS}
     overall.update(
-        auc_add=_mean([d["auc_add"] for d in objs]), auc_adds=_mean([d["auc_adds"] for d in objs]),
+        auc_add=_mean([d["auc_add"] for d in objs]),
+        auc_adds=_mean([d["auc_adds"] for d in objs]),
         auc_add_vocap=_mean([d["auc_add_vocap"] for d in objs]),
-        ar_vsd=ar.ar_vsd, ar_mssd=ar.ar_mssd, ar_mspd=ar.ar_mspd, ar=ar.ar,
+        ar_vsd=ar.ar_vsd,
+        ar_mssd=ar.ar_mssd,
+        ar_mspd=ar.ar_mspd,
+        ar=ar.ar,
         acc_5deg_5cm=_mean([d["acc_5deg_5cm"] for d in objs]),
-        re_median_deg=_median([e["re"] for e in est_all]), te_median_mm=_median([e["te"] for e in est_all]),
-        n_targets=int(sum(d["n_targets"] for d in objs)), n_with_estimate=len(est_all),
+        re_median_deg=_median([e["re"] for e in est_all]),
+        te_median_mm=_median([e["te"] for e in est_all]),
+        n_targets=int(sum(d["n_targets"] for d in objs)),
+        n_with_estimate=len(est_all),
         n_unmatched=int(sum(d["n_unmatched"] for d in objs)),
         n_objects=len(objs),
     )
@@ -165,17 +180,25 @@ def _num(x: float | None, w: int = 6) -> str:
 
 def format_table(report: dict) -> str:
     """Human-readable table (percentages), one row per object, then Avg. (ADD over objects, AR over targets)."""
-    head = (f"{'obj':>6} {'n':>6} {'unm.':>5} {'.05d':>5} {'0.1d':>5} {'0.2d':>5} {'0.5d':>5} {'AUC':>5} "
-            f"{'5/5':>5} {'VSD':>5} {'MSSD':>5} {'MSPD':>5} {'AR':>5} {'re°':>6} {'te mm':>6}")
-    lines = ["ADD(-S) accuracy [%] at k*diameter, AUC of ADD(-S) 0-100 mm, 5deg/5cm, BOP19 average recalls [%],",
-             "median rotation / translation errors of the targets' paired estimates", head, "-" * len(head)]
+    head = (
+        f"{'obj':>6} {'n':>6} {'unm.':>5} {'.05d':>5} {'0.1d':>5} {'0.2d':>5} {'0.5d':>5} {'AUC':>5} "
+        f"{'5/5':>5} {'VSD':>5} {'MSSD':>5} {'MSPD':>5} {'AR':>5} {'re°':>6} {'te mm':>6}"
+    )
+    lines = [
+        "ADD(-S) accuracy [%] at k*diameter, AUC of ADD(-S) 0-100 mm, 5deg/5cm, BOP19 average recalls [%],",
+        "median rotation / translation errors of the targets' paired estimates",
+        head,
+        "-" * len(head),
+    ]
 
     def row(name: str, d: dict) -> str:
         unm = "-" if d.get("n_unmatched") is None else d["n_unmatched"]
-        return (f"{name:>6} {d['n_targets']:>6} {unm:>5} {_pct(d['add_0.05d'])} {_pct(d['add_0.1d'])} "
-                f"{_pct(d['add_0.2d'])} {_pct(d['add_0.5d'])} {_pct(d['auc_add'])} {_pct(d['acc_5deg_5cm'])} "
-                f"{_pct(d['ar_vsd'])} {_pct(d['ar_mssd'])} {_pct(d['ar_mspd'])} {_pct(d['ar'])} "
-                f"{_num(d['re_median_deg'])} {_num(d['te_median_mm'])}")
+        return (
+            f"{name:>6} {d['n_targets']:>6} {unm:>5} {_pct(d['add_0.05d'])} {_pct(d['add_0.1d'])} "
+            f"{_pct(d['add_0.2d'])} {_pct(d['add_0.5d'])} {_pct(d['auc_add'])} {_pct(d['acc_5deg_5cm'])} "
+            f"{_pct(d['ar_vsd'])} {_pct(d['ar_mssd'])} {_pct(d['ar_mspd'])} {_pct(d['ar'])} "
+            f"{_num(d['re_median_deg'])} {_num(d['te_median_mm'])}"
+        )
 
     for o, d in sorted(report["per_object"].items(), key=lambda kv: int(kv[0])):
         lines.append(row(o, d))
@@ -190,8 +213,11 @@ def curves(groups: Sequence[bop19.TargetGroup], key: str, thresholds: Sequence[f
     """{"thresholds": [...], "overall": [...], "per_object": {obj: [...]}} recalls at each threshold."""
     scores = [bop19.score(groups, key, [th]) for th in thresholds]
     objs = sorted({g.obj_id for g in groups})
-    return {"thresholds": list(thresholds), "overall": [s.recall for s in scores],
-            "per_object": {o: [s.obj_recall(o) for s in scores] for o in objs}}
+    return {
+        "thresholds": list(thresholds),
+        "overall": [s.recall for s in scores],
+        "per_object": {o: [s.obj_recall(o) for s in scores] for o in objs},
+    }
 
 
 def write_plots(plot_dir: str | os.PathLike, groups: Sequence[bop19.TargetGroup], n_steps: int = 50) -> list[Path]:
@@ -207,9 +233,11 @@ def write_plots(plot_dir: str | os.PathLike, groups: Sequence[bop19.TargetGroup]
     plot_dir.mkdir(parents=True, exist_ok=True)
     frac = [0.5 * (i + 1) / n_steps for i in range(n_steps)]
     px = [50.0 * (i + 1) / n_steps for i in range(n_steps)]
-    specs = [("add", "ad", frac, "ADD(-S) threshold [fraction of diameter]"),
-             ("mssd", "mssd", frac, "MSSD threshold [fraction of diameter]"),
-             ("mspd", "mspd", px, "MSPD threshold [px at 640 px width]")]
+    specs = [
+        ("add", "ad", frac, "ADD(-S) threshold [fraction of diameter]"),
+        ("mssd", "mssd", frac, "MSSD threshold [fraction of diameter]"),
+        ("mspd", "mspd", px, "MSPD threshold [px at 640 px width]"),
+    ]
     out = []
     for name, key, ths, xlabel in specs:
         c = curves(groups, key, ths)

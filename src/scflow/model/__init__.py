@@ -1,4 +1,5 @@
 """The SCFlow network: encoders, correlation, recurrent update, pose head, PnP path."""
+
 from torch import nn
 
 from scflow.config import ModelConfig, count_parameters

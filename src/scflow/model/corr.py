@@ -3,6 +3,7 @@
 Pixel convention as everywhere in scflow: pixel centres at integer coordinates. Pooled level l pixel j
 covers level-0 pixels [2^l j, 2^l (j+1)), so a level-0 coordinate x sits at (x + 0.5) / 2^l - 0.5 there.
 """
+
 from __future__ import annotations
 
 import math
@@ -50,10 +51,9 @@ def lookup_correlation(pyramid: list[Tensor], coords: Tensor, radius: int) -> Te
         scale = 2.0 / torch.tensor([Wl, Hl], device=coords.device, dtype=coords.dtype)
         # normalised grid of level-l pixel (x + 0.5) / 2^l - 0.5 + offset: ((.) + 0.5) * 2 / size - 1,
         # with the centre part on the small (n,1,1,2) tensor and one broadcast add for the window.
-        c = (centre + 0.5) * (scale / 2 ** lvl) - 1.0
+        c = (centre + 0.5) * (scale / 2**lvl) - 1.0
         grid = c + win * scale
-        s = F.grid_sample(corr, grid.to(corr.dtype), mode="bilinear", padding_mode="zeros",
-                          align_corners=False)
+        s = F.grid_sample(corr, grid.to(corr.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
         out.append(s.reshape(B, h, w, -1))
     return torch.cat(out, -1).permute(0, 3, 1, 2).contiguous()
 

@@ -3,6 +3,7 @@
 The same module serves as the shared feature encoder (InstanceNorm) and as the context encoder
 (BatchNorm by default) of the rendered crop; output stride 8.
 """
+
 from __future__ import annotations
 
 import torch
@@ -47,9 +48,13 @@ class BasicEncoder(nn.Module):
         w0, w1, w2 = widths
         self.stem = nn.Sequential(nn.Conv2d(3, w0, 7, stride=2, padding=3), make_norm(norm, w0), nn.ReLU())
         self.layers = nn.Sequential(
-            ResidualBlock(w0, w0, norm), ResidualBlock(w0, w0, norm),
-            ResidualBlock(w0, w1, norm, stride=2), ResidualBlock(w1, w1, norm),
-            ResidualBlock(w1, w2, norm, stride=2), ResidualBlock(w2, w2, norm))
+            ResidualBlock(w0, w0, norm),
+            ResidualBlock(w0, w0, norm),
+            ResidualBlock(w0, w1, norm, stride=2),
+            ResidualBlock(w1, w1, norm),
+            ResidualBlock(w1, w2, norm, stride=2),
+            ResidualBlock(w2, w2, norm),
+        )
         self.proj = nn.Conv2d(w2, out_dim, 1)
         for m in self.modules():
             if isinstance(m, nn.Conv2d):

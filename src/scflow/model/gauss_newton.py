@@ -12,6 +12,7 @@ Update parametrisation: rotation about the object origin in the camera frame, th
     Y' = Exp(w) (Y - t) + t + v,   i.e. R' = Exp(w) R,  t' = t + v,
 so w (radians) is about the object, not the camera, and v is in mm.
 """
+
 from __future__ import annotations
 
 import torch
@@ -22,34 +23,46 @@ from scflow.geometry import _skew, axis_angle_to_matrix, make_pose, project
 
 def projection_jacobian(Y: Tensor, K: Tensor) -> Tensor:
     """d(project(Y, K))/dY: Y (B,N,3) camera frame, K (B,3,3) -> (B,N,2,3). Any K (skew included)."""
-    p = Y @ K.transpose(-1, -2)                                  # (B,N,3)
+    p = Y @ K.transpose(-1, -2)  # (B,N,3)
     z = p[..., 2:3].clamp_min(1e-6)
     uv = p[..., :2] / z
     # d(p_i / p_2)/dY = (K_i - uv_i K_2) / p_2
     return (K[:, None, :2, :] - uv[..., :, None] * K[:, None, 2:3, :]) / z[..., None]
 
 
-def pose_residual_jacobian(T: Tensor, X: Tensor, target: Tensor, K: Tensor,
-                           coeff: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def pose_residual_jacobian(
+    T: Tensor, X: Tensor, target: Tensor, K: Tensor, coeff: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Residuals and Jacobian of correspondences that are linear combinations of projections.
 
     T (B,4,4); X (B,N,G,3) model points, G per correspondence; coeff (B,N,G) (None: all 1);
     target (B,N,2) px; K (B,3,3) -> (r (B,N,2) = sum_g coeff_g project(T X_g) - target,
     J (B,N,2,6) = dr/d(w, v) at 0, z (B,N,G) depths of T X). G = 1, coeff = 1: plain 2D-3D matches.
     """
-    P = X @ T[:, None, :3, :3].transpose(-1, -2)                # R X: the point about the object origin
+    P = X @ T[:, None, :3, :3].transpose(-1, -2)  # R X: the point about the object origin
     Y = P + T[:, None, None, :3, 3]
     c = torch.ones_like(Y[..., 0]) if coeff is None else coeff
     r = (project(Y.flatten(1, 2), K).unflatten(1, Y.shape[1:3]) * c[..., None]).sum(2) - target
     dY = torch.cat([-_skew(P), torch.eye(3, dtype=X.dtype, device=X.device).expand(P.shape + (3,))], -1)
     Jp = projection_jacobian(Y.flatten(1, 2), K).unflatten(1, Y.shape[1:3])  # (B,N,G,2,3)
-    J = ((Jp @ dY) * c[..., None, None]).sum(2)                 # (B,N,2,6)
+    J = ((Jp @ dY) * c[..., None, None]).sum(2)  # (B,N,2,6)
     return r, J, Y[..., 2]
 
 
-def gauss_newton_pose(T: Tensor, X: Tensor, target: Tensor, weight: Tensor, K: Tensor, steps: int = 3,
-                      damping: float = 1e-3, huber_px: float = 4.0, min_points: int = 6,
-                      max_angle: float = 0.5, max_trans: float = 0.5, coeff: Tensor | None = None) -> Tensor:
+def gauss_newton_pose(
+    T: Tensor,
+    X: Tensor,
+    target: Tensor,
+    weight: Tensor,
+    K: Tensor,
+    steps: int = 3,
+    damping: float = 1e-3,
+    huber_px: float = 4.0,
+    min_points: int = 6,
+    max_angle: float = 0.5,
+    max_trans: float = 0.5,
+    coeff: Tensor | None = None,
+) -> Tensor:
     """Refine T so that the projections of X match target in the weighted least-squares sense.
 
     T (B,4,4) start pose; X (B,N,3) model points, or (B,N,G,3) with coeff (B,N,G) for correspondences
@@ -64,7 +77,7 @@ def gauss_newton_pose(T: Tensor, X: Tensor, target: Tensor, weight: Tensor, K: T
     if X.dim() == 3:
         X = X[:, :, None]
     eye6 = torch.eye(6, dtype=X.dtype, device=X.device)
-    enough = (weight > 0).sum(1) >= min_points                  # (B,)
+    enough = (weight > 0).sum(1) >= min_points  # (B,)
     for _ in range(steps):
         r, J, z = pose_residual_jacobian(T, X, target, K, coeff)
         w = weight * (z > 1e-3).all(-1).to(weight.dtype)
@@ -72,8 +85,8 @@ def gauss_newton_pose(T: Tensor, X: Tensor, target: Tensor, weight: Tensor, K: T
             rn = torch.linalg.vector_norm(r.detach(), dim=-1)
             w = w * (huber_px / rn.clamp_min(huber_px))
         Jw = J * w[..., None, None]
-        H = torch.einsum("bnki,bnkj->bij", Jw, J)               # (B,6,6)
-        g = torch.einsum("bnki,bnk->bi", Jw, r)                 # (B,6)
+        H = torch.einsum("bnki,bnkj->bij", Jw, J)  # (B,6,6)
+        g = torch.einsum("bnki,bnk->bi", Jw, r)  # (B,6)
         s = torch.rsqrt(torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12))  # Jacobi scaling
         Hs = H * s[:, :, None] * s[:, None, :] + damping * eye6
         xi = -torch.linalg.solve(Hs, (g * s)[..., None])[..., 0] * s

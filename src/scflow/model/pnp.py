@@ -1,6 +1,7 @@
 """The PnP pose path (PFA-style): 2D-3D correspondences from a flow and the rendered depth at the reference
 pose, solved with OpenCV RANSAC + EPnP. No gradients; a per-sample loop over the batch (OpenCV is per
 problem), never over pixels."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,8 +38,9 @@ def correspondences(flow: Tensor, X: Tensor, valid: Tensor) -> tuple[list[np.nda
     return p3, p2
 
 
-def solve_pnp_ransac(p3: np.ndarray, p2: np.ndarray, K: np.ndarray, params: PnPParams,
-                     rng: np.random.Generator) -> np.ndarray | None:
+def solve_pnp_ransac(
+    p3: np.ndarray, p2: np.ndarray, K: np.ndarray, params: PnPParams, rng: np.random.Generator
+) -> np.ndarray | None:
     """(n,3) model mm, (n,2) px, K (3,3) -> pose (4,4) float64, or None when fewer than min_points
     correspondences (or inliers), or OpenCV fails or puts the object behind the camera."""
     n = len(p3)
@@ -49,8 +51,14 @@ def solve_pnp_ransac(p3: np.ndarray, p2: np.ndarray, K: np.ndarray, params: PnPP
         p3, p2 = p3[sel], p2[sel]
     try:
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-            np.ascontiguousarray(p3), np.ascontiguousarray(p2), K.astype(np.float64), None,
-            iterationsCount=params.iters, reprojectionError=params.reproj_px, flags=cv2.SOLVEPNP_EPNP)
+            np.ascontiguousarray(p3),
+            np.ascontiguousarray(p2),
+            K.astype(np.float64),
+            None,
+            iterationsCount=params.iters,
+            reprojectionError=params.reproj_px,
+            flags=cv2.SOLVEPNP_EPNP,
+        )
     except cv2.error:
         return None
     if not ok or inliers is None or len(inliers) < params.min_points:
@@ -65,8 +73,9 @@ def solve_pnp_ransac(p3: np.ndarray, p2: np.ndarray, K: np.ndarray, params: PnPP
 
 
 @torch.no_grad()
-def pnp_poses(flow: Tensor, X: Tensor, valid: Tensor, K: Tensor, T_prev: Tensor,
-              params: PnPParams | None = None) -> tuple[Tensor, Tensor]:
+def pnp_poses(
+    flow: Tensor, X: Tensor, valid: Tensor, K: Tensor, T_prev: Tensor, params: PnPParams | None = None
+) -> tuple[Tensor, Tensor]:
     """Poses from flow correspondences: flow (B,2,H,W), X (B,H,W,3), valid (B,H,W), K (B,3,3),
     T_prev (B,4,4) -> (T (B,4,4) like T_prev, ok (B,) bool). Failed samples keep T_prev."""
     params = params or PnPParams()

@@ -1,6 +1,7 @@
 """Pose regressor: (GRU hidden state, residual flow, visibility mask) at 1/8 -> residual pose (6D rotation,
 DeepIM-style translation update). Output layers start at the identity update, so an untrained head leaves
 the pose unchanged; a per-class head keeps one output slot per object, gathered per sample."""
+
 from __future__ import annotations
 
 import torch
@@ -22,12 +23,16 @@ class _Trunk(nn.Module):
         groups = max(1, conv_dim // 16)
         layers = []
         for i in range(3):
-            layers += [nn.Conv2d(cin if i == 0 else conv_dim, conv_dim, 3, stride=2, padding=1),
-                       nn.GroupNorm(groups, conv_dim), nn.ReLU()]
+            layers += [
+                nn.Conv2d(cin if i == 0 else conv_dim, conv_dim, 3, stride=2, padding=1),
+                nn.GroupNorm(groups, conv_dim),
+                nn.ReLU(),
+            ]
             spatial = _conv_out(spatial)
         self.convs = nn.Sequential(*layers)
-        self.fc = nn.Sequential(nn.Linear(conv_dim * spatial * spatial, fc_dims[0]), nn.ReLU(),
-                                nn.Linear(fc_dims[0], fc_dims[1]), nn.ReLU())
+        self.fc = nn.Sequential(
+            nn.Linear(conv_dim * spatial * spatial, fc_dims[0]), nn.ReLU(), nn.Linear(fc_dims[0], fc_dims[1]), nn.ReLU()
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         return self.fc(self.convs(x).flatten(1))
@@ -46,16 +51,27 @@ class PoseHead(nn.Module):
     """forward(h (B,hidden,h,w), flow (B,2,h,w), mask (B,1,h,w) | None, obj_index (B,) long)
     -> (rot6d (B,6), d (B,3)) for geometry.apply_pose_update."""
 
-    def __init__(self, hidden: int, spatial: int, flow_dim: int, mask_dim: int | None, conv_dim: int,
-                 fc_dims: tuple, slots: int = 1, branches: str = "shared"):
+    def __init__(
+        self,
+        hidden: int,
+        spatial: int,
+        flow_dim: int,
+        mask_dim: int | None,
+        conv_dim: int,
+        fc_dims: tuple,
+        slots: int = 1,
+        branches: str = "shared",
+    ):
         super().__init__()
         self.slots = slots
-        self.flow_enc = nn.Sequential(nn.Conv2d(2, flow_dim, 7, padding=3), nn.ReLU(),
-                                      nn.Conv2d(flow_dim, flow_dim, 3, padding=1), nn.ReLU())
+        self.flow_enc = nn.Sequential(
+            nn.Conv2d(2, flow_dim, 7, padding=3), nn.ReLU(), nn.Conv2d(flow_dim, flow_dim, 3, padding=1), nn.ReLU()
+        )
         self.mask_enc = None
         if mask_dim is not None:
-            self.mask_enc = nn.Sequential(nn.Conv2d(1, mask_dim, 3, padding=1), nn.ReLU(),
-                                          nn.Conv2d(mask_dim, mask_dim, 3, padding=1), nn.ReLU())
+            self.mask_enc = nn.Sequential(
+                nn.Conv2d(1, mask_dim, 3, padding=1), nn.ReLU(), nn.Conv2d(mask_dim, mask_dim, 3, padding=1), nn.ReLU()
+            )
         cin = hidden + flow_dim + (mask_dim or 0)
         self.trunk = _Trunk(cin, conv_dim, fc_dims, spatial)
         # "separate": the paper's two networks of the same architecture; "shared": the authors' one trunk.

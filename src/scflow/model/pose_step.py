@@ -17,6 +17,7 @@ and all share one signature:
 The regressor's weights stay registered on SCFlow as `pose_head` (checkpoint keys); the step objects are
 plain callables around it.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -110,9 +111,17 @@ class GaussNewtonStep:
         B = T.shape[0]
         with fp32_geometry(it.flow):
             w = w_cells if it.mask_low is None else w_cells * it.mask_low.float().reshape(B, -1)
-            T_new = gauss_newton_pose(T.detach().float(), Xg, cell_targets(base, it.flow.float()), w,
-                                      frame.K.float(), steps=self.steps, huber_px=self.huber_px,
-                                      min_points=self.min_points, coeff=coeff)
+            T_new = gauss_newton_pose(
+                T.detach().float(),
+                Xg,
+                cell_targets(base, it.flow.float()),
+                w,
+                frame.K.float(),
+                steps=self.steps,
+                huber_px=self.huber_px,
+                min_points=self.min_points,
+                coeff=coeff,
+            )
         return T_new.to(T.dtype)
 
 

@@ -4,6 +4,7 @@ regressor. `SCFlow.forward` follows the algorithm of docs/method.md step by step
 Resolutions: images and depth at S x S ("full"), features, correlation, GRU and flows inside the loop at
 S/8 in 1/8-resolution pixels. Low-resolution pixel i sits at full-resolution coordinate 8 i + 3.5.
 """
+
 from __future__ import annotations
 
 import torch
@@ -53,25 +54,48 @@ class SCFlow(nn.Module):
         self.cfg = cfg
         self.fnet = BasicEncoder(cfg.feat_dim, cfg.enc_widths, cfg.feature_norm)
         self.cnet = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.enc_widths, cfg.context_norm)
-        self.update = UpdateBlock(CorrBlock.planes(cfg.corr_levels, cfg.corr_radius), cfg.hidden_dim,
-                                  cfg.context_dim, cfg.motion_dims, cfg.motion_out_dim, cfg.flow_head_dim,
-                                  cfg.mask_head_dim if cfg.mask_head else None, cfg.upsample == "convex")
+        self.update = UpdateBlock(
+            CorrBlock.planes(cfg.corr_levels, cfg.corr_radius),
+            cfg.hidden_dim,
+            cfg.context_dim,
+            cfg.motion_dims,
+            cfg.motion_out_dim,
+            cfg.flow_head_dim,
+            cfg.mask_head_dim if cfg.mask_head else None,
+            cfg.upsample == "convex",
+        )
         self.pose_head = None
         if cfg.pose == "regressor":
-            self.pose_head = PoseHead(cfg.hidden_dim, cfg.crop_size // 8, cfg.pose_flow_dim,
-                                      cfg.pose_mask_dim if cfg.mask_head else None, cfg.pose_conv_dim,
-                                      cfg.pose_fc_dims, cfg.num_slots, cfg.pose_branches)
+            self.pose_head = PoseHead(
+                cfg.hidden_dim,
+                cfg.crop_size // 8,
+                cfg.pose_flow_dim,
+                cfg.pose_mask_dim if cfg.mask_head else None,
+                cfg.pose_conv_dim,
+                cfg.pose_fc_dims,
+                cfg.num_slots,
+                cfg.pose_branches,
+            )
         self.pose_step = pose_step_for(cfg, self.pose_head)  # step 6, chosen once (model/pose_step.py)
 
     def _check(self, real: Tensor, render: Tensor, depth0: Tensor, K: Tensor, T0: Tensor, obj_index: Tensor):
         B, S = real.shape[0], self.cfg.crop_size
-        want = {"real": (real, (B, 3, S, S)), "render": (render, (B, 3, S, S)), "depth0": (depth0, (B, S, S)),
-                "K": (K, (B, 3, 3)), "T0": (T0, (B, 4, 4)), "obj_index": (obj_index, (B,))}
+        want = {
+            "real": (real, (B, 3, S, S)),
+            "render": (render, (B, 3, S, S)),
+            "depth0": (depth0, (B, S, S)),
+            "K": (K, (B, 3, 3)),
+            "T0": (T0, (B, 4, 4)),
+            "obj_index": (obj_index, (B,)),
+        }
         for name, (x, shape) in want.items():
             if tuple(x.shape) != shape:
                 raise InputError(f"SCFlow.forward {name}", f"shape {tuple(x.shape)}, expected {shape}")
-        if not self.cfg.class_agnostic and obj_index.numel() and (
-                int(obj_index.min()) < 0 or int(obj_index.max()) >= self.cfg.num_slots):
+        if (
+            not self.cfg.class_agnostic
+            and obj_index.numel()
+            and (int(obj_index.min()) < 0 or int(obj_index.max()) >= self.cfg.num_slots)
+        ):
             raise InputError("SCFlow.forward obj_index", f"values must be in [0, {self.cfg.num_slots})")
 
     def _upsample(self, base_full: Tensor, delta: Tensor, up_mask: Tensor | None) -> Tensor:
@@ -85,9 +109,18 @@ class SCFlow(nn.Module):
         up = upsample_bilinear(delta) if up_mask is None else upsample_convex(delta, up_mask)
         return base_full + up
 
-    def forward(self, real: Tensor, render: Tensor, depth0: Tensor, K: Tensor, T0: Tensor,
-                obj_index: Tensor, iters: int | None = None, run_pnp: bool | None = None,
-                return_flows: bool | str = True) -> dict:
+    def forward(
+        self,
+        real: Tensor,
+        render: Tensor,
+        depth0: Tensor,
+        K: Tensor,
+        T0: Tensor,
+        obj_index: Tensor,
+        iters: int | None = None,
+        run_pnp: bool | None = None,
+        return_flows: bool | str = True,
+    ) -> dict:
         """real, render (B,3,S,S) in [0,1]; depth0 (B,S,S) mm rendered at T0; K (B,3,3) crop intrinsics;
         T0 (B,4,4) the reference pose; obj_index (B,) long slot index (ModelConfig.object_index).
 
@@ -138,11 +171,11 @@ class SCFlow(nn.Module):
         poses, flows, masks = [], [], []
         for k in range(iters):
             # 4. Lookup centre: pose-induced flow (shape) or the accumulated own flow (free). Detached.
-            look, look_full = ((pif, pif_full) if shape_lookup else (flow, flow_full))
+            look, look_full = (pif, pif_full) if shape_lookup else (flow, flow_full)
             look, look_full = look.detach(), look_full.detach()
             # 5. GRU update (hidden state NOT detached) -> residual flow, visibility mask.
             h, delta, mask_logit, up_mask = self.update(h, c, corr(coords0 + look), look)
-            flow = look + delta                                    # intermediate flow F_k (1/8)
+            flow = look + delta  # intermediate flow F_k (1/8)
             mask_low = None if mask_logit is None else torch.sigmoid(mask_logit)
             it = Iterate(h, flow, pif, mask_low)
             if full_at(k):
@@ -157,8 +190,9 @@ class SCFlow(nn.Module):
             T = step(frame, it, T)
             poses.append(T)
             # 7. New pose-induced flow from X under the new (detached) pose, for the next lookup.
-            pif, pif_full = self.pose_flow(frame, T.detach(), full=k + 1 < iters and full_at(k + 1),
-                                           previous_full=pif_full)
+            pif, pif_full = self.pose_flow(
+                frame, T.detach(), full=k + 1 < iters and full_at(k + 1), previous_full=pif_full
+            )
         if not return_flows:
             flows, masks = [], []
         return {"poses": poses, "flows": flows, "masks": masks}
@@ -170,7 +204,7 @@ class SCFlow(nn.Module):
     def context(self, render: Tensor) -> tuple[Tensor, Tensor]:
         """render (B,3,S,S) -> GRU initial state h = tanh, context c = relu halves (B,hidden|context,h,w)."""
         ctx = self.cnet(render)
-        return torch.tanh(ctx[:, :self.cfg.hidden_dim]), torch.relu(ctx[:, self.cfg.hidden_dim:])
+        return torch.tanh(ctx[:, : self.cfg.hidden_dim]), torch.relu(ctx[:, self.cfg.hidden_dim :])
 
     def geometry(self, depth0: Tensor, K: Tensor, T: Tensor, obj_index: Tensor) -> Frame:
         """Back-projected object coordinates of the render at T and their 1/8 cell samples (model/pose_step.Frame)."""

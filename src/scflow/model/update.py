@@ -1,5 +1,6 @@
 """Recurrent update block (RAFT basic): motion encoder, separable ConvGRU, flow head; plus the authors'
 visibility-mask head and RAFT's optional convex-upsampling mask. All at 1/8 resolution."""
+
 from __future__ import annotations
 
 import torch
@@ -55,8 +56,17 @@ def _head(cin: int, mid: int, cout: int) -> nn.Sequential:
 class UpdateBlock(nn.Module):
     """One recurrent step: (h, context, corr, flow) -> (h, delta flow, mask logits | None, up-mask | None)."""
 
-    def __init__(self, corr_planes: int, hidden: int, context: int, motion_dims: tuple, motion_out: int,
-                 flow_head_dim: int, mask_head_dim: int | None, convex: bool):
+    def __init__(
+        self,
+        corr_planes: int,
+        hidden: int,
+        context: int,
+        motion_dims: tuple,
+        motion_out: int,
+        flow_head_dim: int,
+        mask_head_dim: int | None,
+        convex: bool,
+    ):
         super().__init__()
         self.motion = MotionEncoder(corr_planes, motion_dims, motion_out)
         self.gru = SepConvGRU(hidden, context + motion_out)
@@ -64,8 +74,7 @@ class UpdateBlock(nn.Module):
         self.mask_head = None if mask_head_dim is None else _head(hidden, mask_head_dim, 1)
         self.up_mask = None
         if convex:
-            self.up_mask = nn.Sequential(nn.Conv2d(hidden, 256, 3, padding=1), nn.ReLU(),
-                                         nn.Conv2d(256, 64 * 9, 1))
+            self.up_mask = nn.Sequential(nn.Conv2d(hidden, 256, 3, padding=1), nn.ReLU(), nn.Conv2d(256, 64 * 9, 1))
 
     def forward(self, h: Tensor, ctx: Tensor, corr: Tensor, flow: Tensor):
         h = self.gru(h, torch.cat([ctx, self.motion(corr, flow)], 1))

@@ -5,6 +5,7 @@ samples the continuous image point (u=j, v=i). Outputs are float32 torch tensors
 device: rgb (B,H,W,3) in [0,1], depth (B,H,W) camera z in mm (0 = background), mask (B,H,W) bool,
 xyz (B,H,W,3) model-frame mm (0 = background).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -11,6 +11,7 @@ their insides).
 Fork safety: no GL context exists until the first render(), so a renderer can be built in a parent
 process and used in forked DataLoader workers, as long as the parent itself never rendered.
 """
+
 from __future__ import annotations
 
 import os
@@ -214,8 +215,10 @@ class GLRenderer:
         corners = np.repeat(m.vertices[m.faces].reshape(-1, 1, 9), 3, axis=1)
         data = np.concatenate([per_vertex[m.faces], corners], axis=2)
         vbo = ctx.buffer(np.ascontiguousarray(data, dtype=np.float32).tobytes())
-        vaos = {k: ctx.vertex_array(p, [(vbo, "3f 3f 3f 2f 9f", "in_pos", "in_norm", "in_col", "in_uv",
-                                         "in_corners")]) for k, p in self._progs.items()}
+        vaos = {
+            k: ctx.vertex_array(p, [(vbo, "3f 3f 3f 2f 9f", "in_pos", "in_norm", "in_col", "in_uv", "in_corners")])
+            for k, p in self._progs.items()
+        }
         tex = self._dummy_tex
         if m.texture is not None:
             th, tw = m.texture.shape[:2]
@@ -334,7 +337,7 @@ class GLRenderer:
                 ctx.front_face = "cw" if orient > 0 else "ccw"
             vao.render(moderngl.TRIANGLES)
         out = [None, None]
-        for att in ((0, 1) if with_xyz else (0,)):
+        for att in (0, 1) if with_xyz else (0,):
             buf = np.empty((n * H, W, 4), np.float32)
             fbo.read_into(buf, viewport=(0, 0, W, n * H), components=4, attachment=att, dtype="f4")
             out[att] = buf

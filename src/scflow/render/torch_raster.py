@@ -6,6 +6,7 @@ visibility with one `scatter_reduce(amin)` on int64 keys `(float bits of z) << 3
 float32 bit patterns sort like the floats). Pass 2 interpolates the attributes of the winning face at each
 covered pixel. Sampling follows the library convention: pixel (i, j) is evaluated at u = j, v = i.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -86,8 +87,12 @@ class TorchRenderer:
             orient.append(torch.full((nf,), self.meshes[o].cull, dtype=torch.int8, device=self.device))
             off += nv
         return {
-            "xc": torch.cat(xc), "uv": torch.cat(uv), "faces": torch.cat(faces), "fitem": torch.cat(fitem),
-            "vitem": torch.cat(vitem), "orient": torch.cat(orient),
+            "xc": torch.cat(xc),
+            "uv": torch.cat(uv),
+            "faces": torch.cat(faces),
+            "fitem": torch.cat(fitem),
+            "vitem": torch.cat(vitem),
+            "orient": torch.cat(orient),
         }
 
     def _shade(self, bt, packed, fp, zbuf, P, want_xyz: bool = True) -> RenderOutput:
@@ -191,10 +196,16 @@ def _face_setup(packed, near, far, H: int, W: int) -> dict[str, torch.Tensor]:
     sign = torch.where(swap, -1.0, 1.0) * torch.sign(fdet)[:, None]
     za, zb, zc = za[idx], zb[idx], zc[idx]
     return {
-        "faces": f, "item": item[idx], "p0": p0, "d": d, "sign": sign,
+        "faces": f,
+        "item": item[idx],
+        "p0": p0,
+        "d": d,
+        "sign": sign,
         "inv_z": torch.stack([1.0 / za, 1.0 / zb, 1.0 / zc], 1),
-        "x0": x0[idx].long(), "y0": y0[idx].long(),
-        "bw": (x1[idx] - x0[idx] + 1).long(), "bh": (y1[idx] - y0[idx] + 1).long(),
+        "x0": x0[idx].long(),
+        "y0": y0[idx].long(),
+        "bw": (x1[idx] - x0[idx] + 1).long(),
+        "bh": (y1[idx] - y0[idx] + 1).long(),
     }
 
 
