@@ -11,6 +11,10 @@ DATA=${1:-/work/data/demo_synth}; RUNS=${2:-/work/runs}; STEPS=${3:-3000}
 SC=${SCFLOW:-.venv/bin/scflow}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 OUT="$RUNS/M128s"
+HERE=$(cd "$(dirname "$0")" && pwd)
+if [ ! -f "$OUT/last.json" ] && [ -f "$HERE/state_crop128_shading/last.json" ]; then  # a new session: the committed state
+  mkdir -p "$OUT" && cp "$HERE"/state_crop128_shading/* "$OUT"/
+fi
 init=(); [ -f "$OUT/last.json" ] || init=(--init-from "${INIT:-$RUNS/M128/best}")
 "$SC" train --data "$DATA" --config tiny --model-set crop_size=128 --steps "$STEPS" --batch-size 16 --lr 3e-4 \
     --set pct_start=0.05 --set p_detector_noise=0.5 --set w_flow=1.0 --set w_mask=0.0 --set p_shading=0.5 \

@@ -8,6 +8,10 @@ DATA=${1:-/work/data/demo_synth}; RUNS=${2:-/work/runs}; STEPS=${3:-2500}
 SC=${SCFLOW:-.venv/bin/scflow}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 OUT="$RUNS/M192a"
+HERE=$(cd "$(dirname "$0")" && pwd)
+if [ ! -f "$OUT/last.json" ] && [ -f "$HERE/state_crop192/last.json" ]; then  # a new session: the committed state
+  mkdir -p "$OUT" && cp "$HERE"/state_crop192/* "$OUT"/
+fi
 init=(); [ -f "$OUT/last.json" ] || init=(--init-from "${INIT:-$RUNS/M128/best}")
 "$SC" train --data "$DATA" --config tiny --model-set crop_size=192 --steps "$STEPS" --batch-size 16 --lr 2e-4 \
     --set pct_start=0.05 --set p_detector_noise=0.5 --set w_flow=1.0 --set w_mask=0.0 \
