@@ -1,0 +1,91 @@
+"""The shipped refiner's lineage as one learning curve: held-out ADD(-S)-0.1d (detector and paper protocols)
+and flow end-point error against cumulative training CPU-hours, every run drawn from the point where it
+started (its parent's CPU time at the checkpoint it was initialised from).
+
+    python benchmarks/long_run/curve.py --out benchmarks/long_run/curve.png
+
+Reads the committed val.csv of each run (state*/ and logs/). The held-out set is the same in every run
+(256 fixed crops per protocol of the demo objects' `val` split), at each run's own crop size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+# Phase 1 of the original demo refiner: 59 wall-minutes on 2 cores from scratch (benchmarks/demo_refiner/).
+PHASE1_CPU_S = 2 * 3600.0
+L2_AT_500_CPU_S = 238.3  # L2 (--init-from demo, lr 1e-3): training CPU at its best step 500 (session 4)
+
+# name: (val.csv, parent name or None, parent step it started from, label, crop size)
+RUNS = {
+    "L3": ("state/val.csv", None, None, "L3: 64 px, from L2's best", 64),
+    "L3a": ("logs/L3a_val.csv", "L3", 4000, "L3a: 64 px annealed", 64),
+    "M128": ("state_crop128/val.csv", "L3", 4000, "M128: 128 px, from L3's best", 128),
+    "M128a": ("logs/M128a_val.csv", "M128", 1500, "M128a: 128 px annealed", 128),
+    "M128s": ("state_crop128_shading/val.csv", "M128", 1500, "M128s: 128 px + shading/blur aug.", 128),
+    "M192a": ("state_crop192/val.csv", "M128", 1500, "M192a: 192 px annealed", 192),
+}
+
+
+def read(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+
+
+def offsets(rows: dict[str, list[dict]]) -> dict[str, float]:
+    """Cumulative CPU seconds at each run's start."""
+    out = {}
+    for name, (_, parent, step, _, _) in RUNS.items():
+        if parent is None:
+            out[name] = PHASE1_CPU_S + L2_AT_500_CPU_S
+            continue
+        prow = next(r for r in rows[parent] if int(r["step"]) == step)
+        out[name] = out[parent] + prow["cpu_s"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(HERE / "curve.png"))
+    args = ap.parse_args(argv)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = {n: read(HERE / spec[0]) for n, spec in RUNS.items() if (HERE / spec[0]).is_file()}
+    off = offsets(rows)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for name, rs in rows.items():
+        x = [(off[name] + r["cpu_s"]) / 3600.0 for r in rs]
+        lab = RUNS[name][3]
+        axes[0].plot(x, [r["detector_add01"] for r in rs], marker="o", ms=3, label=lab)
+        axes[1].plot(x, [r["paper_add01"] for r in rs], marker="o", ms=3, label=lab)
+        per64 = 64.0 / RUNS[name][4]  # EPE in pixels of a 64 px crop: comparable across crop sizes
+        axes[2].plot(x, [r["detector_epe_px"] * per64 for r in rs], marker="o", ms=3, label=lab)
+    first = rows["L3"][0]
+    for ax, key, title in (
+        (axes[0], "detector_add01_0", "detector protocol: ADD(-S)-0.1d"),
+        (axes[1], "paper_add01_0", "paper protocol: ADD(-S)-0.1d"),
+    ):
+        ax.axhline(first[key], color="grey", ls=":", label="initial poses")
+        ax.set_title(title)
+    axes[2].set_title("detector protocol: flow EPE (px of a 64 px crop)")
+    for ax in axes:
+        ax.set_xlabel("cumulative training CPU-hours (2-core AMD EPYC)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Held-out crops of the demo objects (256 per protocol), the shipped refiner's lineage")
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=90)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
