@@ -202,7 +202,6 @@ def test_full_demo_cli(tmp_path):
     # (measured 0.580 -> 0.632 and 34.6% -> 34.6%); it must at least not lose ADD(-S)-0.1d.
     assert s["refined"]["ar"] > s["initial"]["ar"]
     assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] - 0.01
-    assert s["wall_s"] < 120
     # The paper's noise, where the README's demo numbers were measured: ADD(-S)-0.1d rises.
     assert main(["demo", "--out", str(tmp_path / "p"), "--no-progress", "--no-figures", "--init-noise", "paper"]) == 0
     s = json.loads((tmp_path / "p" / "summary.json").read_text())

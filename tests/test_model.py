@@ -311,8 +311,12 @@ def test_correlation_lookup_matches_direct_dot_products():
 
 
 def test_low_res_pose_flow_equals_bilinear_downsampling():
+    import torch.nn.functional as F
+
     from scflow.model.scflow import cell_centre_points, low_res_pose_flow
-    from scflow.model.update import downsample_flow
+
+    def downsample_flow(flow, factor=8):  # the independent path: bilinear /8 in low-resolution pixels
+        return F.interpolate(flow, scale_factor=1.0 / factor, mode="bilinear", align_corners=False) / factor
 
     cfg = _tiny()
     real, render, depth, K, T0, _ = _inputs(cfg)

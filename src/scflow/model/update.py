@@ -91,11 +91,6 @@ def upsample_bilinear(x: Tensor, factor: int = 8, scale_values: bool = True) -> 
     return up * factor if scale_values else up
 
 
-def downsample_flow(flow: Tensor, factor: int = 8) -> Tensor:
-    """Full-resolution flow (B,2,H,W) -> (B,2,H/f,W/f) in low-resolution pixels (bilinear, /f)."""
-    return F.interpolate(flow, scale_factor=1.0 / factor, mode="bilinear", align_corners=False) / factor
-
-
 def upsample_convex(flow: Tensor, mask: Tensor, factor: int = 8) -> Tensor:
     """RAFT convex upsampling: flow (B,2,h,w), mask (B,9*f*f,h,w) -> (B,2,h*f,w*f) (values times f)."""
     B, _, h, w = flow.shape
