@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--vsd-delta", type=float, default=None, help="VSD visibility tolerance mm (default 15; 5 itodd)")
     p.add_argument("--renderer", choices=("auto", "gl", "torch"), default="auto", help="VSD renderer backend")
-    p.add_argument("--device", default="cpu", help="renderer device (default cpu)")
+    p.add_argument("--device", default="cpu", help="VSD renderer device: auto | cpu | cuda[:N] (default cpu)")
     p.add_argument(
         "--symmetric-obj-ids",
         default=None,
@@ -57,7 +57,9 @@ def run(args: argparse.Namespace) -> int:
     from scflow.errors import InputError
     from scflow.eval.api import evaluate
     from scflow.io_utils import check_output_file
+    from scflow.runtime import resolve_device
 
+    device = str(resolve_device(args.device))  # the VSD renderer's; one spelling for every command
     root = Path(args.dataset)
     if not root.is_dir():
         raise InputError(root, "dataset folder not found")
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         vsd=vsd,
         vsd_delta=args.vsd_delta,
         render_backend=args.renderer,
-        device=args.device,
+        device=device,
         symmetric_obj_ids=sym,
         models_subdir=args.models_subdir,
         progress=args.progress,
