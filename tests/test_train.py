@@ -511,6 +511,14 @@ def test_init_from_another_crop_size_keeps_what_the_pose_head_computes(one_threa
     x = torch.randn(4, 2, 2, 2)
     x3 = torch.nn.functional.interpolate(x, size=(3, 3), mode="nearest")
     assert torch.allclose(x3.flatten(1) @ w3.T, x.flatten(1) @ w.T, atol=1e-5)
+    # and back down (a user fine-tuning a 192 px checkpoint at 64 or 128 px): 3x3 -> 2x2 and 2x2 -> 1x1 give the
+    # old output on the old-size map that repeats each new cell
+    for s_old, s_new in ((3, 2), (2, 1), (3, 1)):
+        w = torch.randn(5, 2 * s_old * s_old)
+        w_small = _resize_flat_fc(w, torch.Size((5, 2 * s_new * s_new)), 2)
+        x_small = torch.randn(4, 2, s_new, s_new)
+        x_big = torch.nn.functional.interpolate(x_small, size=(s_old, s_old), mode="nearest")
+        assert torch.allclose(x_small.flatten(1) @ w_small.T, x_big.flatten(1) @ w.T, atol=1e-5), (s_old, s_new)
     # and the model runs at its own crop size
     B, S = 2, 128
     out = big(

@@ -57,18 +57,26 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
 
 
 def _resize_flat_fc(w: torch.Tensor, shape: torch.Size, channels: int) -> torch.Tensor:
-    """A Linear weight (out, C*s*s) over a flattened (C,s,s) map -> (out, C*n*n) for an n x n map.
+    """A Linear weight (out, C*s*s) over a flattened (C,s,s) map -> (out, C*n*n) for an n x n map, such that
+    the layer computes what the old one computed on the old-size version of the map:
 
-    Each new spatial cell takes the weight of the old cell it falls in, divided by the cells per old
-    cell: on a map that is constant within each old cell the layer gives the old output, so a head
-    trained at one crop size starts a run at another where it left off, not from scratch."""
+    - larger map (n > s): each new cell takes the weight of the old cell it falls in, divided by the new
+      cells per old cell; on a map that is constant within each old cell the output is the old one;
+    - smaller map (n < s): each new cell takes the sum of the weights of the old cells that fall in it; on
+      the old-size map that repeats each new cell, the output is the old one.
+
+    So a head trained at one crop size starts a run at another where it left off, not from scratch."""
     out, s2, n2 = w.shape[0], w.shape[1] // channels, shape[1] // channels
     s, n = round(s2**0.5), round(n2**0.5)
     if s * s * channels != w.shape[1] or n * n * channels != shape[1] or out != shape[0]:
         raise CheckpointError("--init-from", f"pose head FC {tuple(w.shape)} cannot be resized to {tuple(shape)}")
-    src = _nearest_source(s, n).flatten()  # (n*n,) old cell of each new cell
-    count = torch.bincount(src, minlength=s * s).to(w.dtype)  # new cells per old cell
-    return (w.reshape(out, channels, s * s)[:, :, src] / count[src]).reshape(shape)
+    old = w.reshape(out, channels, s * s)
+    if n >= s:
+        src = _nearest_source(s, n).flatten()  # (n*n,) old cell of each new cell
+        count = torch.bincount(src, minlength=s * s).to(w.dtype)  # new cells per old cell
+        return (old[:, :, src] / count[src]).reshape(shape)
+    dst = _nearest_source(n, s).flatten()  # (s*s,) new cell of each old cell
+    return torch.zeros(out, channels, n * n, dtype=w.dtype).index_add_(2, dst, old).reshape(shape)
 
 
 def _nearest_source(s: int, n: int) -> torch.Tensor:
