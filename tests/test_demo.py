@@ -198,10 +198,10 @@ def test_full_demo_cli(tmp_path):
     assert main(["demo", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector"
-    # The default (detector) noise: the under-trained demo refiner raises AR but not ADD(-S)-0.1d
-    # (measured 0.580 -> 0.632 and 34.6% -> 34.6%); it must at least not lose ADD(-S)-0.1d.
-    assert s["refined"]["ar"] > s["initial"]["ar"]
-    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] - 0.01
+    # The default (detector) noise: measured AR 0.580 -> 0.756, ADD(-S)-0.1d 34.6% -> 61.1% with the 192 px
+    # refiner shipped in session 5 (the 64 px one before it: 0.580 -> 0.668, 34.6% -> 42.4%).
+    assert s["refined"]["ar"] > s["initial"]["ar"] + 0.1
+    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.15
     # The paper's noise, where the README's demo numbers were measured: ADD(-S)-0.1d rises.
     assert main(["demo", "--out", str(tmp_path / "p"), "--no-progress", "--no-figures", "--init-noise", "paper"]) == 0
     s = json.loads((tmp_path / "p" / "summary.json").read_text())

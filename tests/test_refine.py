@@ -292,9 +292,9 @@ def demo_synthetic_errors():
 
 
 def test_demo_checkpoint_cuts_the_median_pose_error_under_the_paper_noise(demo_synthetic_errors):
-    """Measured (1 cycle): median ADD/d 0.378 -> 0.292 (x0.77) with the checkpoint shipped on 2026-12-18,
-    fine-tuned with half of its pseudo-initial poses at the detector protocol's smaller noise (the one
-    before, trained at the paper's noise only, gave x0.47 here but made detector-level poses worse); a random
+    """Measured (1 cycle): median ADD/d 0.378 -> 0.196 (x0.52) with the 192 px checkpoint shipped in session 5
+    (the 64 px one before it: 0.292, x0.77; the one before that, trained at the paper's noise only, gave x0.47
+    here but made detector-level poses worse); a random
     or identity network does not move it (tests/test_refine_accuracy.py has the demo split and the bugs this
     kind of test catches)."""
     before, after = demo_synthetic_errors
@@ -304,8 +304,8 @@ def test_demo_checkpoint_cuts_the_median_pose_error_under_the_paper_noise(demo_s
 @pytest.mark.xfail(
     strict=True,
     reason="the shipped demo checkpoint is under-trained (CPU budget; see "
-    "benchmarks/demo_refiner/README.md): it halves the median ADD error (0.378 -> 0.177 d) but "
-    "lifts the share of instances under 0.1 d only from 0 to 1/16, not by the 0.25 asked. strict: "
+    "benchmarks/demo_refiner/README.md): it halves the median ADD error (0.378 -> 0.196 d) but "
+    "lifts the share of instances under 0.1 d only from 0 to 3/16, not by the 0.25 asked. strict: "
     "a checkpoint that passes turns this into an XPASS failure, so the marker must then go",
 )
 def test_demo_checkpoint_lifts_the_share_under_a_tenth_of_the_diameter(demo_synthetic_errors):

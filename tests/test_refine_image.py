@@ -19,9 +19,9 @@ N_IMAGES, OBJECTS = 4, 4
 # call refines 4 objects x 6 = 24 instances and the accuracy test sees 48 per protocol.
 DRAWS = (("detector", 0), ("detector", 1), ("detector", 2), ("paper", 0), ("paper", 1), ("paper", 2))
 # Bars on the median ADD(-S)/diameter, refined / initial, over those 48 instances (1 cycle, 3 iterations).
-# Measured on this data (synth seed 0): detector 0.747, paper 0.699. Over synth seeds 0-5 (same sizes):
-# detector 0.66-1.02 (one seed of six above 0.9: at detector noise the demo refiner gains little), paper
-# 0.68-0.88; on 114 instances of 640x480 images with 4-6 objects: detector 0.955, paper 0.796.
+# Measured with the 64 px demo refiner of session 4 on this data (synth seed 0): detector 0.747, paper 0.699;
+# over synth seeds 0-5 (same sizes): detector 0.66-1.02, paper 0.68-0.88; on 114 instances of 640x480 images
+# with 4-6 objects: detector 0.955, paper 0.796. The 192 px refiner of session 5 passes the same bars.
 MAX_RATIO = {"detector": 0.90, "paper": 0.95}
 
 

@@ -585,8 +585,8 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
     from scflow.train import init_weights_from
 
     monkeypatch.chdir(tmp_path)
-    demo, _, _ = load_model_for_inference("demo")
-    mcfg, _ = get_preset("tiny", object_ids=(1,))
+    demo, demo_cfg, _ = load_model_for_inference("demo")
+    mcfg, _ = get_preset("tiny", object_ids=(1,), crop_size=demo_cfg.crop_size)  # the shipped one is 192 px
     torch.manual_seed(0)
     model = SCFlow(mcfg)
     init_weights_from(model, "demo", mcfg)

@@ -20,6 +20,7 @@ for spec in "train 2500 1" "test 60 2" "val 60 3"; do
   [ -d "$DATA/$1" ] || "$SC" synth --models "$M" --out "$DATA" --split "$1" --images "$2" --seed "$3" \
       --objects-per-image 3-6
 done
+[ "${DATA_ONLY:-0}" = 1 ] && exit 0  # DATA_ONLY=1: only the data (for the other runs of this folder)
 # A new session starts from the committed state (weights, optimiser, RNG, logs): copy it in, then --resume.
 if [ ! -f "$OUT/last.json" ] && [ -f "$HERE/state/last.json" ]; then
   mkdir -p "$OUT" && cp "$HERE"/state/* "$OUT"/
