@@ -45,6 +45,9 @@ class Proc:
             stderr=subprocess.PIPE,
             env=_env(),
             start_new_session=new_session,
+            # A test run started in the background of a non-interactive shell (`make test &`) inherits SIGINT
+            # ignored; the process under test must see Ctrl-C as a user's terminal delivers it.
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
         self.err = b""
         self._t = threading.Thread(target=self._pump, daemon=True)
