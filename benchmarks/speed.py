@@ -264,7 +264,7 @@ class Bench:
                 model.to(memory_format=torch.contiguous_format)
             add("channels_last", off, on, "network forward")
         # 5. Reduced precision autocast (geometry stays float32).
-        from scflow.refine import autocast
+        from scflow.runtime import autocast
 
         precs = ["bf16", "fp16"] if dev.type == "cuda" else (["bf16"] if cpu_has_bf16() else [])
         if not precs:
@@ -513,7 +513,7 @@ def main(argv=None) -> int:
     if a.memory_child:
         return memory_child(json.loads(a.memory_child))
     from scflow.io_utils import write_json_atomic, write_text_atomic
-    from scflow.refine import resolve_device
+    from scflow.runtime import resolve_device
 
     dev = resolve_device(a.device)
     if dev.type == "cuda" and "paper" in a.presets and not a.quick:

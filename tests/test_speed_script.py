@@ -137,7 +137,7 @@ def test_structural_ratio_closed_form():
 
 def test_precision_option_validation():
     from scflow.errors import InputError
-    from scflow.refine import check_precision
+    from scflow.runtime import check_precision
 
     cpu = torch.device("cpu")
     assert check_precision("fp32", cpu) == "fp32" and check_precision("bf16", cpu) == "bf16"

@@ -498,7 +498,7 @@ def collect(args, st: Stages, wall: dict, complete: bool) -> dict:
 
 def run(args) -> dict:
     from scflow.bop.dataset import BopDataset
-    from scflow.refine import resolve_device
+    from scflow.runtime import resolve_device
 
     report_mod = _load_report()
     t_start = time.perf_counter()

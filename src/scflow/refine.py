@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from scflow.errors import CheckpointError, InputError, ScflowError
-from scflow.runtime import PRECISIONS, autocast, check_precision, resolve_device  # noqa: F401 (re-exported)
+from scflow.runtime import autocast, check_precision, resolve_device
 
 # Below this many pixels of the projected box inside the image a crop holds no usable evidence.
 MIN_VISIBLE_AREA_PX = 100.0

@@ -185,9 +185,3 @@ def set_threads(threads: str | int = "auto") -> tuple[int, str]:
         raise InputError("threads", f"must be auto or a number >= 1, got {threads!r}")
     torch.set_num_threads(n)
     return n, "given"
-
-
-def apply_threads_argument(args) -> int:
-    """set_threads(args.threads) for a command (no output: commands print one line per error, and the
-    thread count goes into their summary lines where they have one)."""
-    return set_threads(getattr(args, "threads", "auto"))[0]

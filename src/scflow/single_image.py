@@ -280,7 +280,8 @@ def make_refiner(checkpoint: str | os.PathLike = "demo", meshes: Mapping | None 
     per-class one has a pose head per trained object id and cannot take meshes by label. kw: Refiner's
     (iters, cycles, batch_size, memory_budget_mb, precision, channels_last, compile, renderer)."""
     from scflow.checkpoint import load_model_for_inference
-    from scflow.refine import Refiner, resolve_device
+    from scflow.refine import Refiner
+    from scflow.runtime import resolve_device
 
     dev = resolve_device(device)
     model, cfg, meta = load_model_for_inference(checkpoint, dev)

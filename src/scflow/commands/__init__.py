@@ -5,7 +5,7 @@ from __future__ import annotations
 
 def add_threads_argument(p) -> None:
     """The --threads option of the commands that run the network (refine, demo, train); applied in their
-    run() by scflow.runtime.apply_threads_argument (imported there: torch stays out of `scflow --help`)."""
+    run() by scflow.runtime.set_threads (imported there: torch stays out of `scflow --help`)."""
     p.add_argument(
         "--threads",
         default="auto",

@@ -34,9 +34,9 @@ def run(args: argparse.Namespace) -> int:
 
     from scflow.demo import run_demo
     from scflow.errors import InputError
-    from scflow.runtime import apply_threads_argument
+    from scflow.runtime import set_threads
 
-    apply_threads_argument(args)
+    set_threads(args.threads)
     if args.iters is not None and args.iters < 1:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
     if args.cycles < 1:

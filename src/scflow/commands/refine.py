@@ -128,9 +128,9 @@ def run(args: argparse.Namespace) -> int:
     from scflow.io_utils import check_output_file
     from scflow.refine import Refiner, refine_estimates
     from scflow import shard as sh
-    from scflow.runtime import apply_threads_argument
+    from scflow.runtime import set_threads
 
-    threads = apply_threads_argument(args)
+    threads = set_threads(args.threads)[0]
     if refine_image.wanted(args):
         return refine_image.run(args)
     # SIGTERM is scflow.cli's: it raises runtime.Terminated, so the atomic writers remove their temp files.

@@ -138,9 +138,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from scflow.errors import InputError
     from scflow.train import TrainOptions, train
-    from scflow.runtime import apply_threads_argument
+    from scflow.runtime import set_threads
 
-    apply_threads_argument(args)
+    set_threads(args.threads)
     if args.workers < 0:
         raise InputError("--workers", f"must be >= 0, got {args.workers}")
     if not args.cache_mb >= 0:
