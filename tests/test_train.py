@@ -535,6 +535,43 @@ def test_init_from_another_crop_size_keeps_what_the_pose_head_computes(one_threa
     assert out["poses"][-1].shape == (B, 4, 4) and torch.isfinite(out["poses"][-1]).all()
 
 
+def test_init_from_a_wider_pose_head_starts_at_the_old_update_and_refuses_to_narrow(one_thread):
+    """--init-from into a model whose pose head has more conv channels and FC units: the old weights fill the
+    leading channels/units and new units start cut off from the old ones, so the wider head outputs exactly
+    the old pose update (equal, not close), while its new units have weights to learn; narrowing is refused."""
+    from scflow.checkpoint import load_checkpoint
+    from scflow.errors import CheckpointError
+    from scflow.init_from import init_weights_from
+    from scflow.model.scflow import SCFlow
+
+    src, cfg, _ = load_checkpoint(TINY_PRETRAINED, "cpu")
+    wide_cfg = dataclasses.replace(cfg, pose_conv_dim=4 * cfg.pose_conv_dim, pose_fc_dims=(64, 48))
+    wide = SCFlow(wide_cfg)
+    init_weights_from(wide, str(TINY_PRETRAINED), wide_cfg)
+    for k, v in wide.state_dict().items():  # everything but the head is copied as is
+        if not k.startswith("pose_head."):
+            assert torch.equal(v, src.state_dict()[k]), k
+    n = cfg.crop_size // 8
+    g = torch.Generator().manual_seed(0)
+    h = torch.randn(4, cfg.hidden_dim, n, n, generator=g)
+    flow = torch.randn(4, 2, n, n, generator=g)
+    mask = torch.rand(4, 1, n, n, generator=g)
+    idx = torch.zeros(4, dtype=torch.long)
+    with torch.no_grad():
+        r0, t0 = src.pose_head(h, flow, mask, idx)
+        r1, t1 = wide.pose_head(h, flow, mask, idx)
+    assert torch.equal(r1, r0) and torch.equal(t1, t0)
+    assert (
+        wide.pose_head.rot_out.weight.shape[1] == 48
+        and wide.pose_head.trunk.convs[0].out_channels == 4 * cfg.pose_conv_dim
+    )
+    # the new units are alive: their first-layer weights are not zero
+    assert wide.pose_head.trunk.convs[0].weight[cfg.pose_conv_dim :].abs().sum() > 0
+    narrow_cfg = dataclasses.replace(cfg, pose_fc_dims=(8, 8))
+    with pytest.raises(CheckpointError, match="pose_fc_dims"):
+        init_weights_from(SCFlow(narrow_cfg), str(TINY_PRETRAINED), narrow_cfg)
+
+
 # ------------------------------------------------------------------------------------------ validation
 def test_validation_in_the_loop_logs_both_protocols_keeps_best_and_survives_resume(dataset_root, tmp_path, one_thread):
     from scflow import checkpoint as ckpt

@@ -19,16 +19,20 @@ _VARIANT_FIELDS = {
     "pnp_min_points",
     "detach_mask",
 }
+# Pose-head widths that --init-from may widen (never narrow), keeping what the head computes (_widen).
+_WIDENABLE_FIELDS = {"pose_conv_dim", "pose_fc_dims"}
 
 
 def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     """Copy the weights of checkpoint `path` into `model` (built from mcfg) for --init-from.
 
-    The architectures must agree on every ModelConfig field but the variant switches (_VARIANT_FIELDS)
-    and crop_size; the pose head is copied when both have one, and left at its identity initialisation
-    when only the model has one (a PnP checkpoint as the start of a regressor run). Every convolution is
-    resolution-free; only the pose head's first FC layer sees the crop size (it flattens the trunk's
-    s x s map), and is carried over by `_resize_flat_fc`. Raises CheckpointError otherwise."""
+    The architectures must agree on every ModelConfig field but the variant switches (_VARIANT_FIELDS),
+    crop_size and a wider pose head (_WIDENABLE_FIELDS); the pose head is copied when both have one, and left
+    at its identity initialisation when only the model has one (a PnP checkpoint as the start of a regressor
+    run). Every convolution is resolution-free; only the pose head's first FC layer sees the crop size (it
+    flattens the trunk's s x s map), and is carried over by `_resize_flat_fc`. A wider head gets the old
+    weights in its leading channels and units and zeros where new units feed old ones (`_widen`), so it
+    starts computing exactly the old pose update, with room to learn more. Raises CheckpointError otherwise."""
     from scflow import checkpoint as ckpt
     from scflow.config import config_to_dict
 
@@ -39,6 +43,7 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
         set(_VARIANT_FIELDS)
         | {"crop_size"}
         | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
+        | (_WIDENABLE_FIELDS if _wider_head(src_cfg, mcfg) else set())
     )
     diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
     if diff:
@@ -48,12 +53,49 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     src = {k: v for k, v in net.state_dict().items() if not (k.startswith("pose_head.") and model.pose_head is None)}
     own = model.state_dict()
     for k, v in list(src.items()):
-        if k in own and own[k].shape != v.shape and k.startswith("pose_head.") and k.endswith("fc.0.weight"):
-            src[k] = _resize_flat_fc(v, own[k].shape, mcfg.pose_conv_dim)
+        if k not in own or own[k].shape == v.shape or not k.startswith("pose_head."):
+            continue
+        if k.endswith("fc.0.weight"):  # the trunk's flattened map: crop size first, then width
+            c_old, c_new = src_cfg.pose_conv_dim, mcfg.pose_conv_dim
+            n_cells = own[k].shape[1] // c_new
+            v = _resize_flat_fc(v, torch.Size((v.shape[0], c_old * n_cells)), c_old)
+            if c_new != c_old:  # (out, c_old*n) -> (out, c_new*n): channel-major flatten, old channels first
+                pad = torch.zeros(v.shape[0], c_new * n_cells, dtype=v.dtype)
+                pad[:, : c_old * n_cells] = v
+                v = pad
+        src[k] = _widen(v, own[k]) if v.shape != own[k].shape else v
     missing, unexpected = model.load_state_dict(src, strict=False)
     bad = [k for k in list(missing) + list(unexpected) if not k.startswith("pose_head.")]
     if bad:
         raise CheckpointError(str(path), f"--init-from: weights do not fit ({bad[:3]})")
+
+
+def _wider_head(a, b) -> bool:
+    """True when model config b's pose head is at least as wide as a's everywhere (conv and FC widths)."""
+    fa, fb = tuple(a.pose_fc_dims), tuple(b.pose_fc_dims)
+
+    def per_group(c: int) -> float:  # channels per GroupNorm group (model/pose_head.py: groups = c // 16)
+        return c / max(1, c // 16)
+
+    # Equal group sizes: the old channels fill whole groups, so their normalisation statistics are unchanged.
+    return (
+        b.pose_conv_dim >= a.pose_conv_dim
+        and per_group(a.pose_conv_dim) == per_group(b.pose_conv_dim)
+        and len(fa) == len(fb)
+        and all(y >= x for x, y in zip(fa, fb))
+    )
+
+
+def _widen(old: torch.Tensor, fresh: torch.Tensor) -> torch.Tensor:
+    """A weight `old` of a narrower layer placed in the leading slice of `fresh` (the wider layer's own
+    initialisation). For a weight (out, in, ...), the new inputs' weights into the old outputs are zeroed,
+    so the old outputs are what they were; new outputs keep their random weights and learn. Biases and
+    GroupNorm affine parameters: old values first, the fresh ones (0 / 1) after."""
+    new = fresh.clone()
+    new[tuple(slice(0, n) for n in old.shape)] = old
+    if old.dim() >= 2 and fresh.shape[1] > old.shape[1]:
+        new[: old.shape[0], old.shape[1] :] = 0
+    return new
 
 
 def _resize_flat_fc(w: torch.Tensor, shape: torch.Size, channels: int) -> torch.Tensor:
