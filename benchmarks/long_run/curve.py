@@ -28,6 +28,10 @@ RUNS = {
     "M128a": ("logs/M128a_val.csv", "M128", 1500, "M128a: 128 px annealed", 128),
     "M128s": ("state_crop128_shading/val.csv", "M128", 1500, "M128s: 128 px + shading/blur aug.", 128),
     "M192a": ("state_crop192/val.csv", "M128", 1500, "M192a: 192 px annealed", 192),
+    "M192s": ("state_crop192_shading/val.csv", "M192a", 750, "M192s: 192 px + shading (shipped: step 1000)", 192),
+    "M192d": ("state_crop192_moredata/val.csv", "M192s", 1000, "M192d: + 2,500 more images", 192),
+    "M192w": ("state_crop192_widehead/val.csv", "M192s", 1000, "M192w: M192d + 4x wider pose head", 192),
+    "M256s": ("state_crop256_shading/val.csv", "M192s", 1000, "M256s: 256 px", 256),
 }
 
 
@@ -79,7 +83,7 @@ def main(argv=None) -> int:
     for ax in axes:
         ax.set_xlabel("cumulative training CPU-hours (2-core AMD EPYC)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=6.5, loc="lower right")
     fig.suptitle("Held-out crops of the demo objects (256 per protocol), the shipped refiner's lineage")
     fig.tight_layout()
     fig.savefig(args.out, dpi=90)
