@@ -31,6 +31,7 @@ RUNS = {
     "M192s": ("state_crop192_shading/val.csv", "M192a", 750, "M192s: 192 px + shading (shipped: step 1000)", 192),
     "M192d": ("state_crop192_moredata/val.csv", "M192s", 1000, "M192d: + 2,500 more images", 192),
     "M192w": ("state_crop192_widehead/val.csv", "M192s", 1000, "M192w: M192d + 4x wider pose head", 192),
+    "M192g": ("state_crop192_gn/val.csv", "M192s", 1000, "M192g: M192d with the Gauss-Newton pose", 192),
     "M256s": ("state_crop256_shading/val.csv", "M192s", 1000, "M256s: 256 px", 256),
 }
 
@@ -64,6 +65,7 @@ def main(argv=None) -> int:
 
     rows = {n: read(HERE / spec[0]) for n, spec in RUNS.items() if (HERE / spec[0]).is_file()}
     off = offsets(rows)
+    plt.rcParams["axes.prop_cycle"] = plt.cycler(color=plt.cm.tab20.colors)  # one colour per run
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for name, rs in rows.items():
         x = [(off[name] + r["cpu_s"]) / 3600.0 for r in rs]
