@@ -18,6 +18,7 @@ one cycle, one torch thread, CPU.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import hashlib
 import json
@@ -56,9 +57,10 @@ def variant_checkpoint(src: str, pose: str, tmp: Path) -> str:
     return str(out)
 
 
-def install_split_step() -> None:
-    """Make `pose="regressor"` models use the "split" hybrid (rotation and line of sight from Gauss-Newton on
-    the flow, depth from the regressor); a benchmark-only patch, undone by restore_steps()."""
+@contextlib.contextmanager
+def split_step():
+    """While active, `pose="regressor"` models are built with the "split" hybrid (rotation and line of sight
+    from Gauss-Newton on the flow, depth from the regressor): a benchmark-only patch of pose_step_for."""
     import scflow.model.scflow as S
     from scflow.geometry import make_pose
     from scflow.model.pose_step import GaussNewtonStep
@@ -79,18 +81,13 @@ def install_split_step() -> None:
             tg = Tg[:, :3, 3]
             return make_pose(Tg[:, :3, :3], tg * (Tr[:, 2:3, 3] / tg[:, 2:3]))
 
-    def patched(cfg, head):
-        return Split(orig(cfg, head), GaussNewtonStep(cfg.gn_steps, cfg.gn_huber_px, cfg.pnp_min_points))
-
-    S.pose_step_for, S._orig_pose_step_for = patched, orig
-
-
-def restore_steps() -> None:
-    import scflow.model.scflow as S
-
-    if hasattr(S, "_orig_pose_step_for"):
-        S.pose_step_for = S._orig_pose_step_for
-        del S._orig_pose_step_for
+    S.pose_step_for = lambda cfg, head: Split(
+        orig(cfg, head), GaussNewtonStep(cfg.gn_steps, cfg.gn_huber_px, cfg.pnp_min_points)
+    )
+    try:
+        yield
+    finally:
+        S.pose_step_for = orig
 
 
 def _poses(path: Path) -> dict:
@@ -154,10 +151,8 @@ def main(argv=None) -> int:
             data = Path(SPLITS[split_name])
             for v in args.variants.split(","):
                 ck = args.checkpoint if v in ("regressor", "split") else variant_checkpoint(args.checkpoint, v, tmp)
-                if v == "split":
-                    install_split_step()
-                try:
-                    work = tmp / f"{split_name}_{v}"
+                work = tmp / f"{split_name}_{v}"
+                with split_step() if v == "split" else contextlib.nullcontext():
                     r = run_demo(
                         out_dir=work,
                         checkpoint=ck,
@@ -169,8 +164,6 @@ def main(argv=None) -> int:
                         log=lambda m: None,
                         dataset_dir=data,
                     )
-                finally:
-                    restore_steps()
                 comp = component_errors(data, "test", work)
                 runs.append(
                     {

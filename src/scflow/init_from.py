@@ -56,13 +56,10 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
         if k not in own or own[k].shape == v.shape or not k.startswith("pose_head."):
             continue
         if k.endswith("fc.0.weight"):  # the trunk's flattened map: crop size first, then width
-            c_old, c_new = src_cfg.pose_conv_dim, mcfg.pose_conv_dim
-            n_cells = own[k].shape[1] // c_new
+            c_old = src_cfg.pose_conv_dim
+            n_cells = own[k].shape[1] // mcfg.pose_conv_dim
+            # Channel-major flatten: the old channels' cells are the leading columns, which _widen keeps.
             v = _resize_flat_fc(v, torch.Size((v.shape[0], c_old * n_cells)), c_old)
-            if c_new != c_old:  # (out, c_old*n) -> (out, c_new*n): channel-major flatten, old channels first
-                pad = torch.zeros(v.shape[0], c_new * n_cells, dtype=v.dtype)
-                pad[:, : c_old * n_cells] = v
-                v = pad
         src[k] = _widen(v, own[k]) if v.shape != own[k].shape else v
     missing, unexpected = model.load_state_dict(src, strict=False)
     bad = [k for k in list(missing) + list(unexpected) if not k.startswith("pose_head.")]
