@@ -225,3 +225,16 @@ def test_demo_name_finds_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert meta.path == str(tmp_path / "demo_refiner") and meta.object_ids == [3, 7]
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_model_for_inference("nonexistent_name", "cpu")
+
+
+def test_refiner_takes_the_checkpoints_recommended_cycles_unless_told(tmp_path):
+    from scflow.refine import Refiner
+
+    model, mcfg, _ = _tiny()
+    save_checkpoint(tmp_path / "rec", model, mcfg, META, extra={"inference": {"cycles": 3}})
+    save_checkpoint(tmp_path / "plain", model, mcfg, META)
+    save_checkpoint(tmp_path / "bad", model, mcfg, META, extra={"inference": {"cycles": "two"}})
+    assert Refiner.from_checkpoint(tmp_path / "rec", meshes={}, device="cpu").cycles == 3
+    assert Refiner.from_checkpoint(tmp_path / "rec", meshes={}, device="cpu", cycles=1).cycles == 1
+    assert Refiner.from_checkpoint(tmp_path / "plain", meshes={}, device="cpu").cycles == 1
+    assert Refiner.from_checkpoint(tmp_path / "bad", meshes={}, device="cpu").cycles == 1

@@ -103,7 +103,7 @@ def make_gt_dataset(root: Path, n_images=2):
 def test_demo_pipeline_writes_everything(tmp_path):
     from scflow.bop.results import read_results_csv
     from scflow.bop.dataset import BopDataset
-    from scflow.demo import run_demo
+    from scflow.demo import format_comparison, run_demo
     from scflow.protocols import PROTOCOLS, perturbed_initial_poses
 
     make_gt_dataset(tmp_path / "ds")
@@ -145,7 +145,17 @@ def test_demo_pipeline_writes_everything(tmp_path):
         dataset_dir=tmp_path / "ds",
         progress=False,
         log=logs.append,
+        baseline=True,
     )
+    # The baseline refines the same initial poses; its row is in the table and in the comparison.
+    base = read_results_csv(tmp_path / "out2" / "baseline.csv")
+    assert [e.obj_id for e in base] == [e.obj_id for e in init] and len(base) == 3
+    assert 0.0 <= again["baseline"]["add_0.1d"] <= 1.0 and again["baseline"]["ms_per_object"] > 0
+    assert (tmp_path / "out2" / "report_baseline.json").is_file()
+    assert again["table"].splitlines()[3].startswith("DIS+PnP")
+    both = format_comparison([again, {**again, "protocol": "paper"}]).splitlines()
+    assert "detector noise" in both[0] and "paper noise" in both[0] and both[4].startswith("DIS+PnP baseline")
+    assert f"{100 * again['refined']['add_0.1d']:.1f}" in both[3] and "baseline" not in res
     assert np.array_equal(
         np.stack([e.t for e in read_results_csv(tmp_path / "out2" / "init.csv")]), np.stack([e.t for e in init])
     )
@@ -168,15 +178,24 @@ def test_demo_pipeline_writes_everything(tmp_path):
 
 
 def test_demo_init_noise_option(tmp_path, monkeypatch, capsys):
-    """`scflow demo --init-noise` reaches run_demo(protocol=...); detector by default; bad names exit 2."""
+    """`scflow demo` runs both protocols (detector first, with the pictures) unless --init-noise names one;
+    bad names exit 2."""
     import scflow.demo
     from scflow.cli import main
 
     seen = []
-    monkeypatch.setattr(scflow.demo, "run_demo", lambda *a, **kw: seen.append(kw["protocol"]) or {})
-    assert main(["demo", "--out", str(tmp_path / "a")]) == 0
-    assert main(["demo", "--out", str(tmp_path / "b"), "--init-noise", "paper"]) == 0
-    assert seen == ["detector", "paper"]
+    monkeypatch.setattr(
+        scflow.demo,
+        "run_demo",
+        lambda out, **kw: seen.append((out, kw["protocol"], kw["figures"], kw["baseline"])) or {},
+    )
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["demo", "--out", str(a)]) == 0
+    # Default: both protocols with the baseline, the detector one (with the pictures) in --out.
+    assert seen == [(a, "detector", True, True), (a / "paper_noise", "paper", False, True)]
+    seen.clear()
+    assert main(["demo", "--out", str(b), "--init-noise", "paper", "--no-baseline"]) == 0
+    assert seen == [(b, "paper", True, False)]
     with pytest.raises(SystemExit) as e:
         main(["demo", "--init-noise", "nope"])
     assert e.value.code == 2 and "--init-noise" in capsys.readouterr().err
@@ -197,12 +216,13 @@ def test_full_demo_cli(tmp_path):
 
     assert main(["demo", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
-    assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector"
-    # The default (detector) noise: measured AR 0.580 -> 0.756, ADD(-S)-0.1d 34.6% -> 61.1% with the 192 px
-    # refiner shipped in session 5 (the 64 px one before it: 0.580 -> 0.668, 34.6% -> 42.4%).
-    assert s["refined"]["ar"] > s["initial"]["ar"] + 0.1
-    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.15
-    # The paper's noise, where the README's demo numbers were measured: ADD(-S)-0.1d rises.
-    assert main(["demo", "--out", str(tmp_path / "p"), "--no-progress", "--no-figures", "--init-noise", "paper"]) == 0
-    s = json.loads((tmp_path / "p" / "summary.json").read_text())
-    assert s["protocol"] == "paper" and s["refined"]["add_0.1d"] > s["initial"]["add_0.1d"]
+    assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector" and s["cycles"] == 2
+    # Detector noise: measured AR 0.580 -> 0.799, ADD(-S)-0.1d 34.6% -> 65.4% with the wide-head refiner
+    # shipped in session 7 at its 2 cycles (baseline 56.5%, 0.753); the session-5 one 0.756 / 61.1%.
+    assert s["refined"]["ar"] > s["initial"]["ar"] + 0.15
+    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.25
+    assert s["refined"]["add_0.1d"] > s["baseline"]["add_0.1d"] and s["refined"]["ar"] > s["baseline"]["ar"]
+    # The paper's noise: measured 0.0% -> 34.1%, AR 0.215 -> 0.557 (baseline 11.9%, 0.279).
+    p = json.loads((tmp_path / "d" / "paper_noise" / "summary.json").read_text())
+    assert p["protocol"] == "paper" and p["figures"] == 0
+    assert p["refined"]["add_0.1d"] >= p["initial"]["add_0.1d"] + 0.25 and p["refined"]["ar"] > p["baseline"]["ar"]

@@ -568,7 +568,9 @@ def test_init_from_a_wider_pose_head_starts_at_the_old_update_and_refuses_to_nar
     # the new units are alive: their first-layer weights are not zero
     assert wide.pose_head.trunk.convs[0].weight[cfg.pose_conv_dim :].abs().sum() > 0
     narrow_cfg = dataclasses.replace(cfg, pose_fc_dims=(8, 8))
-    with pytest.raises(CheckpointError, match="pose_fc_dims"):
+    # the error says what to pass instead (the checkpoint's own value, as --model-set takes it)
+    want = ",".join(str(x) for x in cfg.pose_fc_dims)
+    with pytest.raises(CheckpointError, match=f"pose_fc_dims .*--model-set pose_fc_dims={want}\\)"):
         init_weights_from(SCFlow(narrow_cfg), str(TINY_PRETRAINED), narrow_cfg)
 
 
@@ -623,7 +625,14 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
 
     monkeypatch.chdir(tmp_path)
     demo, demo_cfg, _ = load_model_for_inference("demo")
-    mcfg, _ = get_preset("tiny", object_ids=(1,), crop_size=demo_cfg.crop_size)  # the shipped one is 192 px
+    # the shipped one is 192 px with a wider pose head (the README's fine-tune command sets the same)
+    mcfg, _ = get_preset(
+        "tiny",
+        object_ids=(1,),
+        crop_size=demo_cfg.crop_size,
+        pose_conv_dim=demo_cfg.pose_conv_dim,
+        pose_fc_dims=demo_cfg.pose_fc_dims,
+    )
     torch.manual_seed(0)
     model = SCFlow(mcfg)
     init_weights_from(model, "demo", mcfg)

@@ -106,6 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split-seed", type=int, default=2)
     ap.add_argument("--noise-seed", type=int, default=123)
     ap.add_argument("--cycles", default="1,2,3")
+    ap.add_argument("--iters", type=int, default=None, help="GRU iterations per cycle (default: the checkpoint's)")
     ap.add_argument("--metrics", default=None, help="training metrics.csv (default: CHECKPOINT/metrics.csv)")
     ap.add_argument("--out", default="benchmarks/demo_refiner")
     ap.add_argument("--name", default="results")
@@ -134,6 +135,7 @@ def main(argv=None) -> int:
                 seed=args.noise_seed,
                 protocol=proto,
                 cycles=c,
+                iters=args.iters,
                 figures=False,
                 progress=False,
                 log=lambda m: None,

@@ -5,7 +5,10 @@ evaluation protocol (`scflow.protocols`; default `detector`: Euler angles N(0, 5
 z N(0, 20 mm); `paper`: the paper's training noise 15 deg / 15 / 15 / 50 mm; fixed seed), refines them with the
 demo checkpoint, evaluates initial and refined poses with `eval.api.evaluate`, and writes to `out_dir`:
 init.csv, refined.csv, report_init.json, report_refined.json, summary.json and one PNG per image
-(contours at the initial pose in red and at the refined pose in green, plus per-iteration strips).
+(contours at the initial pose in red and at the refined pose in green, plus per-iteration strips). With
+`baseline=True` the learning-free DIS-flow + PnP loop (scflow.baseline) refines the same initial poses
+(baseline.csv, report_baseline.json) and gets a row in the table; `format_comparison` puts several protocols'
+runs side by side (what `scflow demo` prints).
 """
 
 from __future__ import annotations
@@ -44,9 +47,12 @@ def _metric(report: dict, *names: str) -> float | None:
     return None
 
 
-def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: str | None = None) -> str:
-    """The demo's short result table: ADD(-S)-0.1d (%), AR and ms per object for initial/refined poses,
-    and (with `protocol`) a last line naming the noise of the initial poses."""
+def format_table(
+    rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: str | None = None, baseline: tuple | None = None
+) -> str:
+    """The demo's short result table: ADD(-S)-0.1d (%), AR and ms per object for initial/refined poses
+    (and the baseline's, `baseline` = (report, ms_per_object)), and (with `protocol`) a last line naming the
+    noise of the initial poses."""
 
     def pct(v):
         return "   n/a" if v is None else f"{100 * v:6.1f}"
@@ -55,7 +61,10 @@ def format_table(rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: 
         return "   n/a" if v is None else f"{v:6.3f}"
 
     lines = [f"{'poses':10s} {'ADD(-S)-0.1d %':>15s} {'AR':>7s} {'ms/object':>10s}"]
-    for name, rep, ms in (("initial", rep_init, None), ("refined", rep_ref, ms_per_object)):
+    rows = [("initial", rep_init, None), ("refined", rep_ref, ms_per_object)]
+    if baseline is not None:
+        rows.append(("DIS+PnP", baseline[0], baseline[1]))
+    for name, rep, ms in rows:
         add = _metric(rep, "add_0.1d", "add(-s)_0.1d", "adds_0.1d", "add-s_0.1d")
         lines.append(
             f"{name:10s} {pct(add):>15s} {ar(_metric(rep, 'ar', 'AR', 'bop19_average_recall')):>7s} "
@@ -72,18 +81,22 @@ def run_demo(
     device: str = "auto",
     seed: int = DEMO_SEED,
     iters: int | None = None,
-    cycles: int = 1,
+    cycles: int | None = None,
     figures: bool = True,
     progress: bool = True,
     log: Callable[[str], None] = print,
     dataset_dir: str | os.PathLike | None = None,
     split_name: str = "test",
     protocol: str = DEMO_PROTOCOL,
+    baseline: bool = False,
+    log_table: bool = True,
 ) -> dict:
     """Run the demo end to end; returns a summary dict (also written as summary.json).
 
     dataset_dir: a BOP dataset with GT to run on instead of the demo split (built on first use).
-    protocol: the initial-pose noise, a name of `scflow.protocols.PROTOCOLS` ("detector" or "paper")."""
+    protocol: the initial-pose noise, a name of `scflow.protocols.PROTOCOLS` ("detector" or "paper").
+    baseline: also refine the same initial poses with the learning-free baseline (scflow.baseline).
+    log_table: log the result table (the CLI prints one table for all its protocols instead)."""
     import time
 
     from scflow.bop.dataset import BopDataset
@@ -120,10 +133,16 @@ def run_demo(
     write_results_csv(out / "refined.csv", refined)
     rep_init = evaluate(root, split_name, init, out_json=out / "report_init.json")
     rep_ref = evaluate(root, split_name, refined, out_json=out / "report_refined.json")
+    base = None
+    if baseline:
+        base = _run_baseline(split, models, init, out, log)
+        base["report"] = evaluate(root, split_name, base.pop("rows"), out_json=out / "report_baseline.json")
     n_fig = 0
     if figures:
         n_fig = write_figures(out, refiner, split, init, refined, summary["iter_poses"])
-    table = format_table(rep_init, rep_ref, summary["ms_per_object"], protocol)
+    table = format_table(
+        rep_init, rep_ref, summary["ms_per_object"], protocol, None if base is None else (base["report"], base["ms"])
+    )
     result = {
         "dataset": str(root),
         "checkpoint": refiner.name,
@@ -143,14 +162,72 @@ def run_demo(
         "figures": n_fig,
         "wall_s": time.perf_counter() - t_start,
     }
+    if base is not None:
+        result["baseline"] = {
+            "method": "DIS flow + RANSAC-PnP (scflow.baseline), 3 rounds",
+            "add_0.1d": _metric(base["report"], "add_0.1d"),
+            "ar": _metric(base["report"], "ar"),
+            "ms_per_object": base["ms"],
+        }
     write_json_atomic(out / "summary.json", _jsonable(result))
-    log(table)
+    if log_table:
+        log(table)
+    extra = ", baseline.csv, report_baseline.json" if base is not None else ""
     log(
-        f"wrote {out}/init.csv, refined.csv, report_init.json, report_refined.json and {n_fig} pictures "
+        f"wrote {out}/init.csv, refined.csv, report_init.json, report_refined.json{extra} and {n_fig} pictures "
         f"({result['wall_s']:.0f} s)"
     )
     result["table"] = table
     return result
+
+
+def _run_baseline(split, models: Path, init: list, out: Path, log) -> dict:
+    """The learning-free baseline on the demo's initial poses -> {"rows", "ms"}; writes baseline.csv.
+    One OpenCV thread, as it was benchmarked (restored after)."""
+    import cv2
+
+    from scflow.baseline import refine_estimates as baseline_refine
+    from scflow.bop.results import write_results_csv
+
+    threads = cv2.getNumThreads()
+    try:
+        rows, summary = baseline_refine(split, models, init, backend="auto", log=lambda m: None)
+    finally:
+        cv2.setNumThreads(threads)
+    write_results_csv(out / "baseline.csv", rows)
+    # The mean (total time / instances), as the refiner's ms_per_object, so the two rows compare.
+    return {"rows": rows, "ms": summary["ms_per_object_mean"]}
+
+
+def format_comparison(results: list[dict]) -> str:
+    """One table for several `run_demo` results (one per protocol), side by side: ADD(-S)-0.1d (%) and AR of
+    the initial poses, scflow's and (where run) the baseline's, and ms per object."""
+
+    def cell(m: dict | None, ms: float | None = None) -> str:
+        if not m:
+            return f"{'-':>6s} {'-':>6s} {'-':>7s}"
+        add, ar = m.get("add_0.1d"), m.get("ar")
+        a = "   n/a" if add is None else f"{100 * add:6.1f}"
+        r = "   n/a" if ar is None else f"{ar:6.3f}"
+        return f"{a} {r} {'-' if ms is None else f'{ms:.1f}':>7s}"
+
+    head = f"{'':22s}" + "".join(f" | {r['protocol'] + ' noise':^21s}" for r in results)
+    sub = f"{'poses':22s}" + "".join(f" | {'ADD %':>6s} {'AR':>6s} {'ms/obj':>7s}" for _ in results)
+    c = results[0].get("cycles", 1)
+    rows = [
+        ("initial", [cell(r["initial"]) for r in results]),
+        (f"scflow ({c} cycle{'s' if c != 1 else ''})", [cell(r["refined"], r["ms_per_object"]) for r in results]),
+    ]
+    if any("baseline" in r for r in results):
+        rows.append(
+            (
+                "DIS+PnP baseline",
+                [cell(r.get("baseline"), (r.get("baseline") or {}).get("ms_per_object")) for r in results],
+            )
+        )
+    lines = [head, sub] + [f"{n:22s}" + "".join(f" | {x}" for x in cells) for n, cells in rows]
+    lines += [describe_protocol(r["protocol"]) for r in results]
+    return "\n".join(lines)
 
 
 def write_figures(out: Path, refiner, split, init: list, refined: list, iter_poses: dict[int, np.ndarray]) -> int:

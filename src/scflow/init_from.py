@@ -48,7 +48,10 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
     if diff:
         raise CheckpointError(
-            str(path), f"--init-from: architecture differs from the requested one in {', '.join(diff)}"
+            str(path),
+            f"--init-from: architecture differs from the requested one in {', '.join(diff)} (the checkpoint has "
+            + " ".join(f"--model-set {k}={_cli_value(a.get(k))}" for k in diff)
+            + ")",
         )
     src = {k: v for k, v in net.state_dict().items() if not (k.startswith("pose_head.") and model.pose_head is None)}
     own = model.state_dict()
@@ -124,3 +127,10 @@ def _nearest_source(s: int, n: int) -> torch.Tensor:
         torch.arange(s * s, dtype=torch.float32).reshape(1, 1, s, s), size=(n, n), mode="nearest"
     )
     return idx.reshape(n, n).long()
+
+
+def _cli_value(v) -> str:
+    """A config value as `--model-set KEY=VALUE` takes it (tuples comma-separated)."""
+    if isinstance(v, (list, tuple)):
+        return ",".join(str(x) for x in v)
+    return str(v).lower() if isinstance(v, bool) else str(v)

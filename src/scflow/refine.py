@@ -164,12 +164,22 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def default_cycles(meta) -> int:
+    """The refinement cycles a checkpoint recommends (meta.extra["inference"]["cycles"], written at export
+    from measured held-out accuracy), else 1."""
+    extra = getattr(meta, "extra", None) or {}
+    inf = extra.get("inference") if isinstance(extra, dict) else None
+    c = inf.get("cycles", 1) if isinstance(inf, dict) else 1
+    return int(c) if isinstance(c, int) and c >= 1 else 1
+
+
 class Refiner:
     """Refine batches of object instances with one SCFlow model.
 
     model / model_cfg / meta as returned by `checkpoint.load_model_for_inference`; meshes: {obj_id: Mesh}
     or a BOP `models/` folder (meshes loaded on first use). iters defaults to the model config's; cycles
-    re-render at the refined pose and run again; batch_size / memory_budget_mb bound the instances per
+    re-render at the refined pose and run again (default: the checkpoint's recommended number,
+    `default_cycles`); batch_size / memory_budget_mb bound the instances per
     network call (on CUDA an out-of-memory chunk is split in halves and retried). precision: "fp32",
     "bf16" (CPU with AMX/AVX512-BF16, or CUDA) or "fp16" (CUDA only) autocast of the network (pose
     geometry stays float32); channels_last: NHWC convolutions (often faster on CPU with oneDNN).
@@ -188,7 +198,7 @@ class Refiner:
         device="auto",
         renderer=None,
         iters: int | None = None,
-        cycles: int = 1,
+        cycles: int | None = None,
         batch_size: int = 16,
         memory_budget_mb: float | None = None,
         crop_scale: float = 1.1,
@@ -214,7 +224,7 @@ class Refiner:
         self.meta = meta
         self.name = name
         self.iters = int(iters if iters is not None else getattr(model_cfg, "iters", 8))
-        self.cycles = int(cycles)
+        self.cycles = int(cycles if cycles is not None else default_cycles(meta))
         if self.iters < 1 or self.cycles < 1:
             raise InputError("iters/cycles", f"must be >= 1, got iters={self.iters}, cycles={self.cycles}")
         self.crop_size = int(getattr(model_cfg, "crop_size", 256))

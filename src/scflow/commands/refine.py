@@ -73,7 +73,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "checkpoints refine any object id (see Objects below)",
     )
     p.add_argument("--iters", type=int, default=None, help="iterations per cycle (default: the checkpoint's)")
-    p.add_argument("--cycles", type=int, default=1, help="re-render at the refined pose and run again C times")
+    p.add_argument(
+        "--cycles",
+        type=int,
+        default=None,
+        help="re-render at the refined pose and run again C times (default: the checkpoint's recommended, else 1)",
+    )
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default auto)")
     p.add_argument("--batch-size", type=int, default=16, help="instances per network call (default 16)")
     p.add_argument(
@@ -149,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(init, "initial-pose CSV not found")
     if args.iters is not None and args.iters < 1:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
-    if args.cycles < 1:
+    if args.cycles is not None and args.cycles < 1:
         raise InputError("--cycles", f"must be >= 1, got {args.cycles}")
     if args.batch_size < 1:
         raise InputError("--batch-size", f"must be >= 1, got {args.batch_size}")

@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     _refuse_bop_options(args)
     if args.iters is not None and args.iters < 1:
         raise InputError("--iters", f"must be >= 1, got {args.iters}")
-    if args.cycles < 1:
+    if args.cycles is not None and args.cycles < 1:
         raise InputError("--cycles", f"must be >= 1, got {args.cycles}")
     # Outputs first: a directory or unwritable path must not cost the work.
     out = check_output_file(args.out)

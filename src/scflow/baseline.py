@@ -1,0 +1,315 @@
+"""The learning-free baseline every refiner has to beat: render, OpenCV DIS flow, RANSAC-PnP, repeat.
+
+For each instance and iteration: a square crop around the object's projected box at the current pose
+(`Params.crop_scale` x the box, resized to `Params.crop_size`^2, K_crop = M @ K from scflow.crop), the
+object rendered there, OpenCV DIS optical flow (MEDIUM preset) from the grey render to the grey real crop,
+the render's silhouette pixels back-projected to model points (geometry.depth_to_object_points) and matched
+to render pixel + flow, mapped back to full-image pixels, then cv2.solvePnPRansac (SOLVEPNP_ITERATIVE,
+useExtrinsicGuess from the current pose, 3 px, full K). Instances with too few correspondences or inliers
+(or an unusable pose) keep their pose. No training, no learned weights.
+
+Why the flow input is not the plain render (flow_pair): DIS on a render over black against a photo aligns the
+render's black silhouette edge, an edge the photo does not have; measured at the GT pose on the shipped demo
+split (48 instances), the plain input gives a mean flow of (-3.0, +1.1) crop px and a median -5.8% apparent
+scale change, so PnP pushes objects away (median 13 mm). Pasting the render over the real crop, blurring it by
+about the camera's blur, normalising local contrast and a forward-backward check bring that to -0.35% and
+1.2 mm. These settings were chosen on the shipped demo split, not on a benchmark split.
+
+`scflow demo` runs it beside the refiner on the same initial poses; `benchmarks/baselines/dis_pnp.py` is its
+benchmark (both protocols, both flow-input variants, results.json / results.md).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+
+@dataclass
+class Params:
+    """Baseline settings.
+
+    iters: render-flow-PnP rounds. crop_size / crop_scale: the square crop (px) and its side over the
+    projected box's. PnP: reproj_px threshold, ransac_iters, at most max_points random correspondences,
+    at least min_points correspondences and inliers. Flow input (see flow_pair): background "real" pastes
+    the render over the real crop ("black" leaves it on black), render_blur_px (image px) blurs the render
+    like a camera, lcn_sigma / lcn_floor the local contrast normalisation (0 = off), fb_px the
+    forward-backward check (0 = off). seed: correspondence subsampling."""
+
+    iters: int = 3
+    crop_size: int = 256
+    crop_scale: float = 1.2
+    reproj_px: float = 3.0
+    ransac_iters: int = 100
+    max_points: int = 2000
+    min_points: int = 20
+    background: str = "real"
+    render_blur_px: float = 1.0
+    lcn_sigma: float = 8.0
+    lcn_floor: float = 12.0
+    fb_px: float = 2.0
+    seed: int = 0
+
+
+def to_grey(rgb: np.ndarray) -> np.ndarray:
+    """(H,W,3) float RGB in [0,1] -> (H,W) uint8 grey (what DIS takes)."""
+    u8 = np.clip(np.rint(rgb * 255.0), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(u8, cv2.COLOR_RGB2GRAY)
+
+
+def local_contrast(grey: np.ndarray, sigma: float, floor: float = 4.0) -> np.ndarray:
+    """(H,W) uint8 -> (H,W) uint8 locally normalised ((x - local mean) / local std, Gaussian window
+    `sigma` px); sigma <= 0 returns the input."""
+    if sigma <= 0:
+        return grey
+    x = grey.astype(np.float32)
+    mu = cv2.GaussianBlur(x, (0, 0), sigma)
+    sd = np.sqrt(cv2.GaussianBlur((x - mu) ** 2, (0, 0), sigma)) + floor  # flat areas (noise only) stay flat
+    return np.clip((x - mu) / sd * 40.0 + 128.0, 0, 255).astype(np.uint8)
+
+
+def flow_pair(
+    render_rgb: np.ndarray, mask: np.ndarray, real_rgb: np.ndarray, params: Params, crop_px_per_image_px: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The two grey (S,S) uint8 images DIS sees: the render (blurred by params.render_blur_px image px,
+    i.e. that times crop_px_per_image_px crop px; pasted over the real crop with background="real", else
+    on black) and the real crop, both locally contrast-normalised when params.lcn_sigma > 0. Why each
+    step: the module docstring (a render's sharp edges, black background and shading bias DIS)."""
+    if params.render_blur_px > 0:
+        render_rgb = cv2.GaussianBlur(
+            np.ascontiguousarray(render_rgb), (0, 0), params.render_blur_px * crop_px_per_image_px
+        )
+    ren, real = to_grey(render_rgb), to_grey(real_rgb)
+    if params.background == "real":
+        ren = np.where(mask, ren, real)
+    return (
+        local_contrast(ren, params.lcn_sigma, params.lcn_floor),
+        local_contrast(real, params.lcn_sigma, params.lcn_floor),
+    )
+
+
+def fb_consistent(fwd: np.ndarray, bwd: np.ndarray, tol: float) -> np.ndarray:
+    """Forward-backward check: fwd (S,S,2) a -> b, bwd (S,S,2) b -> a -> (S,S) bool, True where going
+    there and back lands within tol px of the start (|fwd(p) + bwd(p + fwd(p))| <= tol)."""
+    S0, S1 = fwd.shape[:2]
+    gx, gy = np.meshgrid(np.arange(S1, dtype=np.float32), np.arange(S0, dtype=np.float32))
+    back = cv2.remap(
+        bwd,
+        gx + fwd[..., 0],
+        gy + fwd[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(1e4, 1e4),
+    )
+    return np.linalg.norm(fwd + back, axis=2) <= tol
+
+
+def flow_correspondences(
+    flow: np.ndarray, X: np.ndarray, mask: np.ndarray, M: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """flow (S,S,2) render -> real crop (DIS: render(v,u) ~ real(v + dv, u + du)), X (S,S,3) model points
+    of the render, mask (S,S) bool silhouette, M (3,3) image px -> crop px
+    -> (points3d (n,3) model mm, points2d (n,2) full-image px), float64."""
+    vv, uu = np.nonzero(mask)
+    # Crop pixel (v, u) sits at crop coordinate (u, v) (pixel centres at integers); its match is + flow.
+    uv_crop = np.stack([uu + flow[vv, uu, 0], vv + flow[vv, uu, 1]], 1).astype(np.float64)
+    Minv = np.linalg.inv(M.astype(np.float64))
+    uv_img = uv_crop @ Minv[:2, :2].T + Minv[:2, 2]  # M is affine (crop.box_to_matrix)
+    keep = np.isfinite(uv_img).all(1)
+    return X[vv, uu].astype(np.float64)[keep], uv_img[keep]
+
+
+def pnp_refine(
+    p3: np.ndarray, p2: np.ndarray, K: np.ndarray, T: np.ndarray, params: Params, rng: np.random.Generator
+) -> tuple[np.ndarray | None, int]:
+    """RANSAC-PnP (iterative, started at T (4,4)) on (n,3) model mm / (n,2) image px with the full K
+    -> (new pose (4,4) float64 or None, inlier count). None for too few points or inliers, an OpenCV
+    failure, a non-finite pose or one behind the camera."""
+    n = len(p3)
+    if n < params.min_points:
+        return None, 0
+    if n > params.max_points:
+        sel = rng.choice(n, params.max_points, replace=False)
+        p3, p2 = p3[sel], p2[sel]
+    rvec0, _ = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3], dtype=np.float64))
+    tvec0 = np.ascontiguousarray(T[:3, 3], dtype=np.float64).reshape(3, 1)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            np.ascontiguousarray(p3),
+            np.ascontiguousarray(p2),
+            np.asarray(K, np.float64),
+            None,
+            rvec0.copy(),
+            tvec0.copy(),
+            useExtrinsicGuess=True,
+            iterationsCount=params.ransac_iters,
+            reprojectionError=params.reproj_px,
+            confidence=0.99,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+    except cv2.error:
+        return None, 0
+    n_in = 0 if inl is None else len(inl)
+    if not ok or n_in < params.min_points:
+        return None, n_in
+    R, _ = cv2.Rodrigues(rvec)
+    t = tvec.reshape(3)
+    if not (np.isfinite(R).all() and np.isfinite(t).all()) or t[2] <= 0:
+        return None, n_in
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, t
+    return out, n_in
+
+
+class DisPnP:
+    """The baseline on one renderer: `refine_image(image, K, obj_ids, T)` refines an image's instances."""
+
+    def __init__(self, models_dir: str | os.PathLike, params: Params | None = None, backend: str = "gl"):
+        from scflow.render import create_renderer
+
+        self.params = params or Params()
+        self.models_dir = Path(models_dir)
+        self.renderer = create_renderer(backend, device="cpu")
+        self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+        self.rng = np.random.default_rng(self.params.seed)
+        self._points: dict[int, torch.Tensor] = {}
+
+    def prepare(self, obj_ids) -> None:
+        """Load meshes and their crop points (1000 surface samples, as the Refiner) once per object."""
+        from scflow.bop.models import model_path
+        from scflow.mesh import load_mesh
+
+        for o in sorted({int(i) for i in obj_ids} - set(self._points)):
+            mesh = load_mesh(model_path(self.models_dir, o))
+            self.renderer.add_mesh(o, mesh)
+            self._points[o] = torch.from_numpy(mesh.sample_points(1000, seed=0))
+
+    def refine_image(
+        self, image: np.ndarray, K: np.ndarray, obj_ids: list[int], T0: np.ndarray
+    ) -> tuple[np.ndarray, list[str | None], list[int]]:
+        """image (H,W,3) uint8, K (3,3), N obj_ids, T0 (N,4,4) mm -> (poses (N,4,4) float64, reason per
+        instance it was passed through unchanged or None, PnP updates accepted per instance)."""
+        from scflow.crop import crop_images, crop_transform
+        from scflow.geometry import depth_to_object_points
+        from scflow.refine import instance_problems
+
+        p = self.params
+        S = p.crop_size
+        self.prepare(obj_ids)
+        N = len(obj_ids)
+        H, W = image.shape[:2]
+        T = np.asarray(T0, np.float64).copy()
+        Kt = torch.as_tensor(np.asarray(K, np.float64))[None].expand(N, 3, 3)
+        pts = torch.stack([self._points[int(o)] for o in obj_ids]).double()
+        reasons = instance_problems(pts, torch.from_numpy(T), Kt, torch.tensor([[H, W]] * N))
+        live = [i for i in range(N) if reasons[i] is None]
+        updates = [0] * N
+        img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float()[None] / 255.0
+        for _ in range(p.iters):
+            if not live:
+                break
+            sel = torch.tensor(live)
+            Tl = torch.from_numpy(T[live])
+            ct = crop_transform(pts[sel], Tl, Kt[sel], S, scale=p.crop_scale)
+            real = crop_images(img.double(), ct.M, S, pad=0.5).float()  # (n,3,S,S), grey outside the image
+            ren = self.renderer.render([obj_ids[i] for i in live], Tl.float(), ct.K_crop.float(), (S, S), xyz=False)
+            X = depth_to_object_points(ren.depth.double(), ct.K_crop, Tl).numpy()
+            rgb, mask = ren.rgb.numpy(), ren.mask.numpy()
+            real_np = real.permute(0, 2, 3, 1).numpy()
+            Ms = ct.M.numpy()
+            before = T[live].copy()
+            for j, i in enumerate(live):
+                a, b = flow_pair(rgb[j], mask[j], real_np[j], p, float(Ms[j][0, 0]))
+                flow = self.dis.calc(a, b, None)
+                keep = mask[j]
+                if p.fb_px > 0:
+                    keep = keep & fb_consistent(flow, self.dis.calc(b, a, None), p.fb_px)
+                p3, p2 = flow_correspondences(flow, X[j], keep, Ms[j])
+                Tn, _ = pnp_refine(p3, p2, K, T[i], p, self.rng)
+                if Tn is not None:
+                    T[i] = Tn
+                    updates[i] += 1
+            # An update that made the pose unusable (behind the camera, off the image) failed: that instance
+            # goes back to its pose before this round and is not refined further.
+            again = instance_problems(pts[sel], torch.from_numpy(T[live]), Kt[sel], torch.tensor([[H, W]] * len(live)))
+            for j, (i, r) in enumerate(zip(live, again)):
+                if r is not None:
+                    T[i] = before[j]
+                    updates[i] -= 1
+            live = [i for i, r in zip(live, again) if r is None]
+        return T, reasons, updates
+
+
+def refine_estimates(
+    split,
+    models_dir,
+    estimates: list,
+    params: Params | None = None,
+    warmup: bool = True,
+    log=print,
+    backend: str = "gl",
+) -> tuple[list, dict]:
+    """Refine BOP19 `PoseEstimate` rows image by image -> (refined rows in input order, summary).
+
+    time of each output row = its image's refinement wall time in s (crop, render, flow, PnP; not image
+    loading). With warmup the first image is refined once untimed first (GL context, caches). backend: the
+    renderer (`scflow.render.create_renderer` name; "auto" where EGL may be missing).
+    summary: images, instances, passed_through, pnp_updates (accepted PnP solves), ms_per_object (median
+    over images of image wall time / instances), cpu_ms_per_object (the same with process CPU time),
+    ms_per_object_mean, seconds."""
+    cv2.setNumThreads(1)  # single-thread timings, like the rest of this machine's benchmarks
+    base = DisPnP(models_dir, params, backend)
+    by_image: dict[tuple[int, int], list[int]] = {}
+    for i, e in enumerate(estimates):
+        by_image.setdefault((int(e.scene_id), int(e.im_id)), []).append(i)
+    out = list(estimates)
+    per_obj_ms, per_obj_cpu_ms, total, n_pass, n_upd = [], [], 0.0, 0, 0
+    base.prepare({e.obj_id for e in estimates})
+    for k, ((s, im), rows) in enumerate(by_image.items()):
+        image = split.rgb(s, im)
+        K = np.asarray(split.camera(s, im)[0], np.float64)
+        ids = [int(estimates[r].obj_id) for r in rows]
+        T0 = np.stack([_pose(estimates[r]) for r in rows])
+        if warmup and k == 0:
+            base.refine_image(image, K, ids, T0)
+            base.rng = np.random.default_rng(base.params.seed)  # the timed run draws as an unwarmed one would
+        t0, c0 = time.perf_counter(), time.process_time()
+        T, reasons, upd = base.refine_image(image, K, ids, T0)
+        dt = time.perf_counter() - t0
+        total += dt
+        per_obj_ms.append(1000.0 * dt / len(rows))
+        # CPU time of this process (all its threads): the figure a busy shared machine distorts least.
+        per_obj_cpu_ms.append(1000.0 * (time.process_time() - c0) / len(rows))
+        for j, r in enumerate(rows):
+            e = estimates[r]
+            if reasons[j] is not None:
+                n_pass += 1
+                log(f"warning: scene {s} image {im} obj {e.obj_id}: passed through unchanged: {reasons[j]}")
+                out[r] = replace(e, time=dt)
+            else:
+                n_upd += upd[j]
+                out[r] = replace(e, R=T[j, :3, :3].copy(), t=T[j, :3, 3].copy(), time=dt)
+    summary = {
+        "images": len(by_image),
+        "instances": len(estimates),
+        "passed_through": n_pass,
+        "pnp_updates": n_upd,
+        "ms_per_object": float(np.median(per_obj_ms)) if per_obj_ms else None,
+        "cpu_ms_per_object": float(np.median(per_obj_cpu_ms)) if per_obj_cpu_ms else None,
+        "ms_per_object_mean": float(1000.0 * total / max(1, len(estimates))),
+        "seconds": total,
+    }
+    return out, summary
+
+
+def _pose(e) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(e.R, np.float64).reshape(3, 3)
+    T[:3, 3] = np.asarray(e.t, np.float64).reshape(3)
+    return T
