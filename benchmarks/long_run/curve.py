@@ -33,6 +33,7 @@ RUNS = {
     "M192w": ("state_crop192_widehead/val.csv", "M192s", 1000, "M192w: M192d + 4x wider pose head", 192),
     "M192g": ("state_crop192_gn/val.csv", "M192s", 1000, "M192g: M192d with the Gauss-Newton pose", 192),
     "M256s": ("state_crop256_shading/val.csv", "M192s", 1000, "M256s: 256 px", 256),
+    "M192w2": ("state_crop192_widehead2/val.csv", "M192w", 2750, "M192w2: shipped (M192w 2750) + 2nd anneal", 192),
 }
 
 

@@ -5,7 +5,7 @@
 # annealed over STEPS (default 3000, peak 1.5e-4).
 # Usage: benchmarks/long_run/run_crop192_moredata.sh [DATA] [MORE] [RUNS_DIR] [STEPS]
 # Its variants (run_crop192_widehead.sh, run_crop192_gn.sh) call it with NAME (run folder), STATE (committed
-# state folder) and MODEL_SETS (extra space-separated --model-set KEY=VALUE) set.
+# state folder), MODEL_SETS and TRAIN_SETS (extra space-separated --model-set / --set KEY=VALUE) set.
 set -euo pipefail
 DATA=${1:-/work/data/demo_synth}; MORE=${2:-/work/data/demo_synth_more}; RUNS=${3:-/work/runs}; STEPS=${4:-3000}
 SC=${SCFLOW:-.venv/bin/scflow}
@@ -15,6 +15,7 @@ M=$(.venv/bin/python -c "from scflow.assets import demo_models_dir; print(demo_m
     --objects-per-image 3-6 --no-progress
 NAME=${NAME:-M192d}; STATE=${STATE:-state_crop192_moredata}
 extra=(); for kv in ${MODEL_SETS:-}; do extra+=(--model-set "$kv"); done
+for kv in ${TRAIN_SETS:-}; do extra+=(--set "$kv"); done
 OUT="$RUNS/$NAME"
 HERE=$(cd "$(dirname "$0")" && pwd)
 if [ ! -f "$OUT/last.json" ] && [ -f "$HERE/$STATE/last.json" ]; then  # a new session
