@@ -39,9 +39,15 @@ def pose_compose(A: Tensor, B: Tensor) -> Tensor:
     return A @ B
 
 
+def _rows_times(X: Tensor, M: Tensor) -> Tensor:
+    """X (...,N,3), M (...,3,3) -> X M^T (...,N,3), computed as (M X^T)^T: the same product, but CPU batched
+    matmul is slow with an inner dimension of 3 and a long N (16 x 36,864 points: 26 ms against 8 ms)."""
+    return (M @ X.transpose(-1, -2)).transpose(-1, -2)
+
+
 def transform_points(T: Tensor, X: Tensor) -> Tensor:
     """T (B,4,4), X (B,N,3) -> R X + t (B,N,3)."""
-    return X @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+    return _rows_times(X, T[..., :3, :3]) + T[..., None, :3, 3]
 
 
 # ------------------------------------------------------------------------------------------- rotations
@@ -222,14 +228,14 @@ def _safe_z(z: Tensor) -> Tensor:
 
 def project(X: Tensor, K: Tensor) -> Tensor:
     """X (B,N,3) camera frame, K (B,3,3) -> uv (B,N,2). |z| < 1e-6 is replaced by 1e-6 (stays finite)."""
-    p = X @ K.transpose(-1, -2)
+    p = _rows_times(X, K)
     return p[..., :2] / _safe_z(p[..., 2:3])
 
 
 def backproject(uv: Tensor, z: Tensor, K: Tensor) -> Tensor:
     """uv (B,N,2), depth z (B,N), K (B,3,3) -> camera-frame points (B,N,3) with that z."""
     ones = torch.ones_like(uv[..., :1])
-    rays = torch.cat([uv, ones], -1) @ torch.linalg.inv(K).transpose(-1, -2)
+    rays = _rows_times(torch.cat([uv, ones], -1), torch.linalg.inv(K))
     return rays / rays[..., 2:3] * z[..., None]
 
 
