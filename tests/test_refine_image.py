@@ -111,6 +111,9 @@ def test_json_camera_and_fx_fy_cx_cy_give_the_same_output(scenes, initial, tmp_p
 
     split, _ = scenes
     argv, which = write_inputs(tmp_path, split, initial, 0, draws=DRAWS[:1])
+    # One thread for both: `--threads auto` follows the machine's load, and another thread count rounds the
+    # float32 network differently (~1e-7), which is not what this test is about.
+    argv += ["--threads", "1"]
     code, _, err = run_cli(argv + ["--out", tmp_path / "a.json"], capsys)
     assert code == 0, err
     assert "refined 4 of 4 objects" in err
