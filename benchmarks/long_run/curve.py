@@ -28,12 +28,13 @@ RUNS = {
     "M128a": ("logs/M128a_val.csv", "M128", 1500, "M128a: 128 px annealed", 128),
     "M128s": ("state_crop128_shading/val.csv", "M128", 1500, "M128s: 128 px + shading/blur aug.", 128),
     "M192a": ("state_crop192/val.csv", "M128", 1500, "M192a: 192 px annealed", 192),
-    "M192s": ("state_crop192_shading/val.csv", "M192a", 750, "M192s: 192 px + shading (shipped: step 1000)", 192),
+    "M192s": ("state_crop192_shading/val.csv", "M192a", 750, "M192s: 192 px + shading (session-5 ship: 1000)", 192),
     "M192d": ("state_crop192_moredata/val.csv", "M192s", 1000, "M192d: + 2,500 more images", 192),
     "M192w": ("state_crop192_widehead/val.csv", "M192s", 1000, "M192w: M192d + 4x wider pose head", 192),
     "M192g": ("state_crop192_gn/val.csv", "M192s", 1000, "M192g: M192d with the Gauss-Newton pose", 192),
     "M256s": ("state_crop256_shading/val.csv", "M192s", 1000, "M256s: 256 px", 256),
-    "M192w2": ("state_crop192_widehead2/val.csv", "M192w", 2750, "M192w2: shipped (M192w 2750) + 2nd anneal", 192),
+    "M192w2": ("state_crop192_widehead2/val.csv", "M192w", 2750, "M192w2: M192w + 2nd anneal (shipped: 1250)", 192),
+    "M192wz": ("state_crop192_widehead_disent/val.csv", "M192w", 2750, "M192wz: M192w2 + disentangled loss", 192),
 }
 
 
