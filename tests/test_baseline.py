@@ -1,4 +1,5 @@
-"""benchmarks/baselines/dis_pnp.py, the learning-free DIS-flow + RANSAC-PnP baseline."""
+"""The learning-free DIS-flow + RANSAC-PnP baseline (scflow/baseline.py) and its benchmark script
+benchmarks/baselines/dis_pnp.py."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+from scflow.baseline import Params, flow_correspondences, refine_estimates
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "baselines" / "dis_pnp.py"
 spec = importlib.util.spec_from_file_location("dis_pnp", SCRIPT)
@@ -31,11 +34,11 @@ def test_correspondences_map_crop_pixels_back_to_the_image():
     X = np.zeros((32, 32, 3))
     X[3, 7], X[20, 11] = (1, 2, 3), (4, 5, 6)
     flow = np.zeros((32, 32, 2), np.float32)
-    p3, p2 = dp.flow_correspondences(flow, X, mask, ct.M[0].numpy())
+    p3, p2 = flow_correspondences(flow, X, mask, ct.M[0].numpy())
     want = unmap_points(torch.tensor([[[7.0, 3.0], [11.0, 20.0]]], dtype=torch.float64), ct.M)[0].numpy()
     assert np.allclose(p3, [[1, 2, 3], [4, 5, 6]]) and np.allclose(p2, want, atol=1e-9)
     flow[3, 7] = (2.0, -1.0)
-    _, p2b = dp.flow_correspondences(flow, X, mask, ct.M[0].numpy())
+    _, p2b = flow_correspondences(flow, X, mask, ct.M[0].numpy())
     s = 1.0 / float(ct.M[0, 0, 0])  # image px per crop px
     assert np.allclose(p2b[0] - p2[0], [2.0 * s, -1.0 * s]) and np.allclose(p2b[1], p2[1])
 
@@ -60,7 +63,7 @@ def test_baseline_lowers_the_median_add_on_the_demo_split():
     images = sorted({(e.scene_id, e.im_id) for e in init})[:6]
     rows = [i for i, e in enumerate(init) if (e.scene_id, e.im_id) in images]
     sub = [init[i] for i in rows]
-    refined, summary = dp.refine_estimates(split, ds.models_dir, sub, dp.Params(iters=3), log=lambda m: None)
+    refined, summary = refine_estimates(split, ds.models_dir, sub, Params(iters=3), log=lambda m: None)
     assert summary["instances"] == len(sub) >= 20 and summary["passed_through"] == 0
     assert summary["pnp_updates"] > 0 and summary["ms_per_object"] > 0
     assert all(

@@ -39,18 +39,7 @@ from pathlib import Path
 import cv2
 import torch
 
-from scflow.baseline import (  # noqa: F401  (the baseline; this file is its benchmark)
-    DisPnP,
-    Params,
-    _pose,
-    fb_consistent,
-    flow_correspondences,
-    flow_pair,
-    local_contrast,
-    pnp_refine,
-    refine_estimates,
-    to_grey,
-)
+from scflow.baseline import Params, refine_estimates  # the baseline itself; this file is its benchmark
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]

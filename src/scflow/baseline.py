@@ -263,7 +263,15 @@ def refine_estimates(
     summary: images, instances, passed_through, pnp_updates (accepted PnP solves), ms_per_object (median
     over images of image wall time / instances), cpu_ms_per_object (the same with process CPU time),
     ms_per_object_mean, seconds."""
-    cv2.setNumThreads(1)  # single-thread timings, like the rest of this machine's benchmarks
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # single-thread timings, like the rest of this machine's benchmarks; restored after
+    try:
+        return _refine_estimates(split, models_dir, estimates, params, warmup, log, backend)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _refine_estimates(split, models_dir, estimates, params, warmup, log, backend) -> tuple[list, dict]:
     base = DisPnP(models_dir, params, backend)
     by_image: dict[tuple[int, int], list[int]] = {}
     for i, e in enumerate(estimates):

@@ -182,18 +182,11 @@ def run_demo(
 
 
 def _run_baseline(split, models: Path, init: list, out: Path, log) -> dict:
-    """The learning-free baseline on the demo's initial poses -> {"rows", "ms"}; writes baseline.csv.
-    One OpenCV thread, as it was benchmarked (restored after)."""
-    import cv2
-
+    """The learning-free baseline on the demo's initial poses -> {"rows", "ms"}; writes baseline.csv."""
     from scflow.baseline import refine_estimates as baseline_refine
     from scflow.bop.results import write_results_csv
 
-    threads = cv2.getNumThreads()
-    try:
-        rows, summary = baseline_refine(split, models, init, backend="auto", log=lambda m: None)
-    finally:
-        cv2.setNumThreads(threads)
+    rows, summary = baseline_refine(split, models, init, backend="auto", log=lambda m: None)
     write_results_csv(out / "baseline.csv", rows)
     # The mean (total time / instances), as the refiner's ms_per_object, so the two rows compare.
     return {"rows": rows, "ms": summary["ms_per_object_mean"]}
