@@ -574,6 +574,35 @@ def test_init_from_a_wider_pose_head_starts_at_the_old_update_and_refuses_to_nar
         init_weights_from(SCFlow(narrow_cfg), str(TINY_PRETRAINED), narrow_cfg)
 
 
+def test_init_from_a_wider_feature_encoder_keeps_its_features_and_the_context_encoder(one_thread):
+    """--init-from into a model with wider feature-encoder stages (enc_widths) and the context encoder kept at
+    the old widths (context_widths): the features are exactly the old ones (InstanceNorm is per channel and new
+    channels feed old ones with zero weights), the new channels have weights to learn, and a context encoder
+    that would change width (its GroupNorm groups would change) or a narrower encoder is refused."""
+    from scflow.checkpoint import load_checkpoint
+    from scflow.errors import CheckpointError
+    from scflow.init_from import init_weights_from
+    from scflow.model.scflow import SCFlow
+
+    src, cfg, _ = load_checkpoint(TINY_PRETRAINED, "cpu")
+    wide_w = tuple(2 * w for w in cfg.enc_widths)
+    wide_cfg = dataclasses.replace(cfg, enc_widths=wide_w, context_widths=cfg.enc_widths)
+    wide = SCFlow(wide_cfg)
+    init_weights_from(wide, str(TINY_PRETRAINED), wide_cfg)
+    img = torch.rand(3, 3, cfg.crop_size, cfg.crop_size, generator=torch.Generator().manual_seed(0))
+    src.eval(), wide.eval()
+    with torch.no_grad():
+        assert torch.equal(wide.fnet(img), src.fnet(img)) and torch.equal(wide.cnet(img), src.cnet(img))
+    assert wide.fnet.stem[0].out_channels == wide_w[0] and wide.cnet.stem[0].out_channels == cfg.enc_widths[0]
+    assert wide.fnet.stem[0].weight[cfg.enc_widths[0] :].abs().sum() > 0  # the new channels are alive
+    both_cfg = dataclasses.replace(cfg, enc_widths=wide_w)  # the context encoder would widen too
+    with pytest.raises(CheckpointError, match="context_widths"):
+        init_weights_from(SCFlow(both_cfg), str(TINY_PRETRAINED), both_cfg)
+    narrow_cfg = dataclasses.replace(cfg, enc_widths=(4, 4, 4), context_widths=cfg.enc_widths)
+    with pytest.raises(CheckpointError, match="enc_widths"):
+        init_weights_from(SCFlow(narrow_cfg), str(TINY_PRETRAINED), narrow_cfg)
+
+
 # ------------------------------------------------------------------------------------------ validation
 def test_validation_in_the_loop_logs_both_protocols_keeps_best_and_survives_resume(dataset_root, tmp_path, one_thread):
     from scflow import checkpoint as ckpt

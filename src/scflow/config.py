@@ -30,6 +30,7 @@ class ModelConfig:
     crop_size: int = 256  # S: input crops are (S,S); features at S/8
     feat_dim: int = 256  # output channels of the shared feature encoder
     enc_widths: tuple = (64, 96, 128)  # residual stages of the RAFT "basic" encoder (stem = widths[0])
+    context_widths: tuple = ()  # the context encoder's stages; () = enc_widths (RAFT: the same)
     feature_norm: str = "instance"  # RAFT: InstanceNorm in the feature encoder
     context_norm: str = "batch"  # RAFT: BatchNorm in the context encoder; "group"/"none" for tiny batches
     hidden_dim: int = 128  # GRU hidden state h (tanh half of the context encoder)
@@ -63,7 +64,7 @@ class ModelConfig:
     gn_huber_px: float = 4.0  # pose="gn": Huber threshold of the reprojection residual (px)
 
     def __post_init__(self) -> None:
-        for k in ("enc_widths", "motion_dims", "pose_fc_dims", "object_ids"):
+        for k in ("enc_widths", "context_widths", "motion_dims", "pose_fc_dims", "object_ids"):
             setattr(self, k, tuple(getattr(self, k)))
         self.object_ids = tuple(int(i) for i in self.object_ids)
         self.validate()
@@ -77,6 +78,8 @@ class ModelConfig:
             raise InputError("config.crop_size", f"must be a multiple of 8 and >= 16, got {self.crop_size}")
         if len(self.enc_widths) != 3 or len(self.motion_dims) != 4 or len(self.pose_fc_dims) != 2:
             raise InputError("config", "enc_widths needs 3, motion_dims 4, pose_fc_dims 2 values")
+        if len(self.context_widths) not in (0, 3):
+            raise InputError("config.context_widths", f"needs 3 values or none, got {self.context_widths}")
         if self.iters < 1 or self.corr_levels < 1 or self.corr_radius < 0:
             raise InputError("config", "iters and corr_levels must be >= 1, corr_radius >= 0")
         if self.crop_size // 8 < 2 ** (self.corr_levels - 1):
@@ -88,6 +91,11 @@ class ModelConfig:
             raise InputError("config.object_ids", "a per-class head (class_agnostic=False) needs object_ids")
         if len(set(self.object_ids)) != len(self.object_ids):
             raise InputError("config.object_ids", f"duplicate ids in {self.object_ids}")
+
+    @property
+    def context_enc_widths(self) -> tuple:
+        """The context encoder's stage widths (context_widths, or enc_widths when that is empty)."""
+        return self.context_widths or self.enc_widths
 
     @property
     def num_slots(self) -> int:

@@ -21,6 +21,8 @@ _VARIANT_FIELDS = {
 }
 # Pose-head widths that --init-from may widen (never narrow), keeping what the head computes (_widen).
 _WIDENABLE_FIELDS = {"pose_conv_dim", "pose_fc_dims"}
+# The same for the feature encoder's stage widths (the context encoder keeps its own: context_widths).
+_WIDENABLE_ENCODER = {"enc_widths", "context_widths"}
 
 
 def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
@@ -32,18 +34,23 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     run). Every convolution is resolution-free; only the pose head's first FC layer sees the crop size (it
     flattens the trunk's s x s map), and is carried over by `_resize_flat_fc`. A wider head gets the old
     weights in its leading channels and units and zeros where new units feed old ones (`_widen`), so it
-    starts computing exactly the old pose update, with room to learn more. Raises CheckpointError otherwise."""
+    starts computing exactly the old pose update, with room to learn more. A wider feature encoder
+    (enc_widths, with the context encoder's widths kept: context_widths = the old enc_widths) is widened the
+    same way: its InstanceNorm is per channel, so the old channels' features are unchanged. Raises
+    CheckpointError otherwise."""
     from scflow import checkpoint as ckpt
     from scflow.config import config_to_dict
 
     # Same resolution as `scflow refine --checkpoint`: a stem, a .json, a run folder or a shipped name (demo).
     net, src_cfg, _ = ckpt.load_model_for_inference(path, "cpu")
     a, b = config_to_dict(src_cfg)["model"], config_to_dict(mcfg)["model"]
+    a["context_widths"], b["context_widths"] = list(src_cfg.context_enc_widths), list(mcfg.context_enc_widths)
     same = (
         set(_VARIANT_FIELDS)
         | {"crop_size"}
         | ({"object_ids"} if a["class_agnostic"] and b["class_agnostic"] else set())
         | (_WIDENABLE_FIELDS if _wider_head(src_cfg, mcfg) else set())
+        | ({"enc_widths"} if _wider_encoder(src_cfg, mcfg) else set())
     )
     diff = sorted(k for k in set(a) | set(b) if k not in same and a.get(k) != b.get(k))
     if diff:
@@ -56,7 +63,7 @@ def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
     src = {k: v for k, v in net.state_dict().items() if not (k.startswith("pose_head.") and model.pose_head is None)}
     own = model.state_dict()
     for k, v in list(src.items()):
-        if k not in own or own[k].shape == v.shape or not k.startswith("pose_head."):
+        if k not in own or own[k].shape == v.shape or not k.startswith(("pose_head.", "fnet.")):
             continue
         if k.endswith("fc.0.weight"):  # the trunk's flattened map: crop size first, then width
             c_old = src_cfg.pose_conv_dim
@@ -83,6 +90,16 @@ def _wider_head(a, b) -> bool:
         and per_group(a.pose_conv_dim) == per_group(b.pose_conv_dim)
         and len(fa) == len(fb)
         and all(y >= x for x, y in zip(fa, fb))
+    )
+
+
+def _wider_encoder(a, b) -> bool:
+    """True when model config b's feature encoder is a's widened (every stage at least as wide) and its
+    normalisation is per channel, so that the old channels compute what they did."""
+    return (
+        a.feature_norm == b.feature_norm
+        and b.feature_norm in ("instance", "none")
+        and all(y >= x for x, y in zip(a.enc_widths, b.enc_widths))
     )
 
 

@@ -53,7 +53,7 @@ class SCFlow(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.fnet = BasicEncoder(cfg.feat_dim, cfg.enc_widths, cfg.feature_norm)
-        self.cnet = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.enc_widths, cfg.context_norm)
+        self.cnet = BasicEncoder(cfg.hidden_dim + cfg.context_dim, cfg.context_enc_widths, cfg.context_norm)
         self.update = UpdateBlock(
             CorrBlock.planes(cfg.corr_levels, cfg.corr_radius),
             cfg.hidden_dim,
