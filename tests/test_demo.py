@@ -217,12 +217,12 @@ def test_full_demo_cli(tmp_path):
     assert main(["demo", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector" and s["cycles"] == 2
-    # Detector noise: measured AR 0.580 -> 0.786, ADD(-S)-0.1d 34.6% -> 64.5% with the wide-head refiner
-    # shipped in session 7 at its 2 cycles (baseline 56.5%, 0.753); the session-5 one 0.756 / 61.1%.
+    # Detector noise: measured AR 0.580 -> 0.817, ADD(-S)-0.1d 34.6% -> 67.9% with the refiner shipped in
+    # session 8 at its 2 cycles (session 7's 0.786 / 64.5%; baseline 56.5%, 0.753); the session-5 one 0.756 / 61.1%.
     assert s["refined"]["ar"] > s["initial"]["ar"] + 0.15
     assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.25
     assert s["refined"]["add_0.1d"] > s["baseline"]["add_0.1d"] and s["refined"]["ar"] > s["baseline"]["ar"]
-    # The paper's noise: measured 0.0% -> 40.5%, AR 0.215 -> 0.587 (baseline 11.9%, 0.279).
+    # The paper's noise: measured 0.0% -> 35.2%, AR 0.215 -> 0.592 (session 7's: 40.5%, 0.587; baseline 11.9%, 0.279).
     p = json.loads((tmp_path / "d" / "paper_noise" / "summary.json").read_text())
     assert p["protocol"] == "paper" and p["figures"] == 0
     assert p["refined"]["add_0.1d"] >= p["initial"]["add_0.1d"] + 0.25 and p["refined"]["ar"] > p["baseline"]["ar"]

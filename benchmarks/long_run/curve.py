@@ -35,7 +35,13 @@ RUNS = {
     "M256s": ("state_crop256_shading/val.csv", "M192s", 1000, "M256s: 256 px", 256),
     "M192w2": ("state_crop192_widehead2/val.csv", "M192w", 2750, "M192w2: M192w + 2nd anneal (shipped: 1250)", 192),
     "M192wz": ("state_crop192_widehead_disent/val.csv", "M192w", 2750, "M192wz: M192w2 + disentangled loss", 192),
-    "M192w3": ("state_crop192_w3/val.csv", "M192w2", 1250, "M192w3: M192w2's best + 3rd anneal, 2,500 more images", 192),
+    "M192w3": (
+        "state_crop192_w3/val.csv",
+        "M192w2",
+        1250,
+        "M192w3: 3rd anneal, 2,500 more images (shipped: 3000)",
+        192,
+    ),
     "M192e": ("state_crop192_wideenc/val.csv", "M192w2", 1250, "M192e: M192w3 with a 2x wider feature encoder", 192),
     "M192c": ("state_crop192_cropscale/val.csv", "M192w2", 1250, "M192c: M192w3 with crop scale U(1.05, 1.15)", 192),
 }

@@ -87,7 +87,9 @@ def pnp_checkpoint(checkpoint: str, dst: Path) -> str:
     cfg2 = dataclasses.replace(cfg, pose="pnp")
     net = SCFlow(cfg2)
     net.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("pose_head.")})
-    keep = {k: getattr(meta, k) for k in ("object_ids", "diameters", "symmetric", "step", "train_config", "novel_objects")}
+    keep = {
+        k: getattr(meta, k) for k in ("object_ids", "diameters", "symmetric", "step", "train_config", "novel_objects")
+    }
     ck.save_checkpoint(dst / "pnp", net, cfg2, keep, extra=dict(meta.extra))
     return str(dst / "pnp")
 
@@ -131,16 +133,24 @@ def main(argv=None) -> int:
         return add_s(*_Rt(a), *_Rt(b), v, is_symmetric(info[a.obj_id])) / info[a.obj_id].diameter
 
     if "crop_scale" in probes:
-        res["crop_scale"] = {s: score(args.data, refine(args.checkpoint, args.data, init, crop_scale=float(s))[0])
-                             for s in args.scales.split(",")}
+        res["crop_scale"] = {
+            s: score(args.data, refine(args.checkpoint, args.data, init, crop_scale=float(s))[0])
+            for s in args.scales.split(",")
+        }
     if "ensemble" in probes:
         rng = np.random.default_rng(0)
         runs = [base] + [refine(args.checkpoint, args.data, jitter(init, rng))[0] for _ in range(args.ensemble - 1)]
         mean = [dataclasses.replace(r, R=R, t=t) for r, (R, t) in zip(base, (chordal_mean(x) for x in zip(*runs)))]
-        res["ensemble"] = {"starts": args.ensemble, "single_jittered": score(args.data, runs[-1]), "mean": score(args.data, mean)}
+        res["ensemble"] = {
+            "starts": args.ensemble,
+            "single_jittered": score(args.data, runs[-1]),
+            "mean": score(args.data, mean),
+        }
     if "own_flow_pnp" in probes:
         with tempfile.TemporaryDirectory() as tmp:
-            res["own_flow_pnp"] = score(args.data, refine(pnp_checkpoint(args.checkpoint, Path(tmp)), args.data, init)[0])
+            res["own_flow_pnp"] = score(
+                args.data, refine(pnp_checkpoint(args.checkpoint, Path(tmp)), args.data, init)[0]
+            )
     if "polish" in probes:
         from scflow.baseline import refine_estimates as dis_pnp
 
@@ -153,9 +163,14 @@ def main(argv=None) -> int:
         for tau in (0.02, 0.05, 0.1, 0.2):
             rows = [b if m < tau else a for a, b, m in zip(base, pol, moved)]
             gate[tau] = {**score(args.data, rows), "share_polished": float((moved < tau).mean())}
-        res["polish"] = {"polished": score(args.data, pol), "oracle_instances_0.1d": float((np.minimum(ea, eb) < 0.1).mean()),
-                         "refined_instances_0.1d": float((ea < 0.1).mean()), "gate": gate}
+        res["polish"] = {
+            "polished": score(args.data, pol),
+            "oracle_instances_0.1d": float((np.minimum(ea, eb) < 0.1).mean()),
+            "refined_instances_0.1d": float((ea < 0.1).mean()),
+            "gate": gate,
+        }
     if "depth_bias" in probes:
+
         def ray_err(rows):
             out = []
             for e in rows:
@@ -165,9 +180,13 @@ def main(argv=None) -> int:
 
         zi, zr = ray_err(init), ray_err(base)
         slope = float(np.polyfit(zi, zr, 1)[0])
-        res["depth_bias"] = {"init_median_abs_mm": float(np.median(abs(zi))), "refined_median_abs_mm": float(np.median(abs(zr))),
-                             "refined_mean_mm": float(zr.mean()), "refined_median_mm": float(np.median(zr)),
-                             "slope_refined_on_init": slope}
+        res["depth_bias"] = {
+            "init_median_abs_mm": float(np.median(abs(zi))),
+            "refined_median_abs_mm": float(np.median(abs(zr))),
+            "refined_mean_mm": float(zr.mean()),
+            "refined_median_mm": float(np.median(zr)),
+            "slope_refined_on_init": slope,
+        }
     res["wall_s"] = time.time() - t0
     res["hardware"] = describe()
 
@@ -182,33 +201,48 @@ def main(argv=None) -> int:
 
 def report(doc: dict) -> str:
     f = lambda s: f"{s['add_0.1d']:.3f} ({s['ar']:.3f})"  # noqa: E731
-    lines = ["# Test-time probes of the shipped refiner (`test_time_probes.py`)", "",
-             "ADD(-S)-0.1d (BOP AR), mean over objects, on the initial poses of each work folder.", ""]
+    lines = [
+        "# Test-time probes of the shipped refiner (`test_time_probes.py`)",
+        "",
+        "ADD(-S)-0.1d (BOP AR), mean over objects, on the initial poses of each work folder.",
+        "",
+    ]
     for name, r in doc.items():
         hw = r.get("hardware", {})
-        lines += [f"## {name}: `{r['work']}`, {r['instances']} instances, checkpoint `{r['checkpoint']}`", "",
-                  f"CPU {hw.get('cpu', '?')}, 1 thread; {r['wall_s'] / 60:.0f} min.", "",
-                  f"- refined (as shipped): {f(r['refined'])}, ADD(-S)-0.05d {r['refined']['add_0.05d']:.3f}, "
-                  f"median rotation error {r['refined']['re_median_deg']:.2f} deg"]
+        lines += [
+            f"## {name}: `{r['work']}`, {r['instances']} instances, checkpoint `{r['checkpoint']}`",
+            "",
+            f"CPU {hw.get('cpu', '?')}, 1 thread; {r['wall_s'] / 60:.0f} min.",
+            "",
+            f"- refined (as shipped): {f(r['refined'])}, ADD(-S)-0.05d {r['refined']['add_0.05d']:.3f}, "
+            f"median rotation error {r['refined']['re_median_deg']:.2f} deg",
+        ]
         if "crop_scale" in r:
             lines.append("- crop scale: " + ", ".join(f"{s}: {f(v)}" for s, v in r["crop_scale"].items()))
         if "ensemble" in r:
             e = r["ensemble"]
-            lines.append(f"- ensemble of {e['starts']} starts: one jittered start {f(e['single_jittered'])}, mean {f(e['mean'])}")
+            lines.append(
+                f"- ensemble of {e['starts']} starts: one jittered start {f(e['single_jittered'])}, mean {f(e['mean'])}"
+            )
         if "own_flow_pnp" in r:
             lines.append(f"- RANSAC-PnP on the network's own flow (pose=pnp, same weights): {f(r['own_flow_pnp'])}")
         if "polish" in r:
             p = r["polish"]
-            lines.append(f"- DIS + PnP polish of the refined poses: {f(p['polished'])}, ADD(-S)-0.05d "
-                         f"{p['polished']['add_0.05d']:.3f}, median rotation {p['polished']['re_median_deg']:.2f} deg; "
-                         f"per instance under 0.1 d: refined {p['refined_instances_0.1d']:.3f}, best of the two (oracle) "
-                         f"{p['oracle_instances_0.1d']:.3f}; gate (polish kept when it moved < tau d): "
-                         + ", ".join(f"{t}: {f(g)} ({g['share_polished']:.0%} kept)" for t, g in p["gate"].items()))
+            lines.append(
+                f"- DIS + PnP polish of the refined poses: {f(p['polished'])}, ADD(-S)-0.05d "
+                f"{p['polished']['add_0.05d']:.3f}, median rotation {p['polished']['re_median_deg']:.2f} deg; "
+                f"per instance under 0.1 d: refined {p['refined_instances_0.1d']:.3f}, best of the two (oracle) "
+                f"{p['oracle_instances_0.1d']:.3f}; gate (polish kept when it moved < tau d): "
+                + ", ".join(f"{t}: {f(g)} ({g['share_polished']:.0%} kept)" for t, g in p["gate"].items())
+            )
         if "depth_bias" in r:
             d = r["depth_bias"]
-            lines.append(f"- depth along the ray: median |error| {d['init_median_abs_mm']:.1f} -> {d['refined_median_abs_mm']:.1f} mm, "
-                         f"refined mean {d['refined_mean_mm']:+.1f} mm (median {d['refined_median_mm']:+.1f}; + = too far), "
-                         f"slope on the initial error {d['slope_refined_on_init']:.2f}")
+            lines.append(
+                f"- depth along the ray: median |error| {d['init_median_abs_mm']:.1f} -> "
+                f"{d['refined_median_abs_mm']:.1f} mm, "
+                f"refined mean {d['refined_mean_mm']:+.1f} mm (median {d['refined_median_mm']:+.1f}; + = too far), "
+                f"slope on the initial error {d['slope_refined_on_init']:.2f}"
+            )
         lines.append("")
     return "\n".join(lines)
 
