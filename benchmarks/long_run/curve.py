@@ -43,6 +43,8 @@ RUNS = {
         192,
     ),
     "M192e": ("state_crop192_wideenc/val.csv", "M192w2", 1250, "M192e: M192w3 with a 2x wider feature encoder", 192),
+    "M192w4": ("state_crop192_w4/val.csv", "M192w3", 3000, "M192w4: 4th anneal from the session-8 ship", 192),
+    "M192e2": ("state_crop192_wideenc2/val.csv", "M192e", 3000, "M192e2: M192e's 2nd anneal", 192),
     "M192c": ("state_crop192_cropscale/val.csv", "M192w2", 1250, "M192c: M192w3 with crop scale U(1.05, 1.15)", 192),
 }
 

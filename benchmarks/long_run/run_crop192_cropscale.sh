@@ -6,4 +6,4 @@
 # Usage: benchmarks/long_run/run_crop192_cropscale.sh [DATA] [MORE] [RUNS_DIR] [STEPS]
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
-NAME=M192c STATE=state_crop192_cropscale TRAIN_SETS="crop_scale=1.05,1.15" exec "$HERE/run_crop192_w3.sh" "$@"
+NAME=${NAME:-M192c} STATE=${STATE:-state_crop192_cropscale} TRAIN_SETS="crop_scale=1.05,1.15" exec "$HERE/run_crop192_w3.sh" "$@"

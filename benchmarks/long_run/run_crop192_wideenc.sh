@@ -7,5 +7,5 @@
 # Usage: benchmarks/long_run/run_crop192_wideenc.sh [DATA] [MORE] [RUNS_DIR] [STEPS]
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
-NAME=M192e STATE=state_crop192_wideenc MODEL_SETS="enc_widths=16,24,32 context_widths=8,12,16" \
+NAME=${NAME:-M192e} STATE=${STATE:-state_crop192_wideenc} MODEL_SETS="enc_widths=16,24,32 context_widths=8,12,16" \
     exec "$HERE/run_crop192_w3.sh" "$@"
