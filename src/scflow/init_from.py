@@ -21,8 +21,6 @@ _VARIANT_FIELDS = {
 }
 # Pose-head widths that --init-from may widen (never narrow), keeping what the head computes (_widen).
 _WIDENABLE_FIELDS = {"pose_conv_dim", "pose_fc_dims"}
-# The same for the feature encoder's stage widths (the context encoder keeps its own: context_widths).
-_WIDENABLE_ENCODER = {"enc_widths", "context_widths"}
 
 
 def init_weights_from(model: torch.nn.Module, path: str, mcfg) -> None:
