@@ -175,6 +175,29 @@ def test_demo_pipeline_writes_everything(tmp_path):
     assert table[0].split()[:1] == ["poses"] and table[1].startswith("initial") and table[2].startswith("refined")
     assert f"{res['ms_per_object']:.1f}" in table[2]
     assert again["figures"] == 0
+    # With the polish (scflow.polish; the demo checkpoint's default) the network's own poses get a row: they
+    # are the unpolished run's poses (same weights and initial poses), and the polish moved them.
+    pol = run_demo(
+        tmp_path / "out3",
+        checkpoint=str(ckpt),
+        device="cpu",
+        iters=2,
+        figures=False,
+        dataset_dir=tmp_path / "ds",
+        progress=False,
+        log=logs.append,
+        polish="dis",
+    )
+    assert pol["polish"] == "dis" and res["polish"] == "none" and "network" not in res
+    net = read_results_csv(tmp_path / "out3" / "network.csv")
+    polished = read_results_csv(tmp_path / "out3" / "refined.csv")
+    assert np.allclose(np.stack([e.t for e in net]), np.stack([e.t for e in ref]), atol=1e-4)
+    assert not np.allclose(np.stack([e.t for e in polished]), np.stack([e.t for e in ref]), atol=1e-2)
+    assert (tmp_path / "out3" / "report_network.json").is_file() and 0.0 <= pol["network"]["add_0.1d"] <= 1.0
+    lines = pol["table"].splitlines()
+    assert lines[1].startswith("initial") and lines[2].startswith("network") and lines[3].startswith("refined")
+    comp = format_comparison([pol]).splitlines()
+    assert comp[3].startswith("scflow network (") and comp[4].startswith("+ DIS polish (1 round)")
 
 
 def test_demo_init_noise_option(tmp_path, monkeypatch, capsys):

@@ -160,6 +160,47 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(ckpt, monkeypatch):
     assert torch.allclose(eager.poses, res.poses, atol=1e-6)
 
 
+def rendered_boxes(poses, obj_ids, seed=0):
+    """One image of the MESHES boxes at `poses` over noise (the torch rasteriser), uint8 (H,W,3)."""
+    from scflow.render import create_renderer
+
+    r = create_renderer("torch", "cpu")
+    for o, m in MESHES.items():
+        r.add_mesh(o, m)
+    img = images(1, seed)[0].astype(np.float32) / 255.0
+    K = torch.as_tensor(K_IMG).float().expand(len(poses), 3, 3)
+    out = r.render(obj_ids, torch.as_tensor(poses).float(), K, (H, W))
+    for k in range(len(poses)):  # painter's order is fine: the test poses do not overlap much
+        m = out.mask[k].numpy()
+        img[m] = out.rgb[k].numpy()[m]
+    return (img * 255).round().astype(np.uint8)
+
+
+def test_polish_runs_after_the_network_on_the_usable_instances(ckpt):
+    """polish="dis": the network's iterations are those of the unpolished Refiner, the final poses then move
+    (one DIS + PnP round on an image of the boxes), a passed-through instance stays as given, and the polish
+    has its own timing inside the instances' times."""
+    gt = GOOD[:2]
+    img = rendered_boxes(gt, [1, 2])
+    start = np.concatenate([gt, pose(0.0, (0, 0, -500))[None]])
+    start[:2, 2, 3] += 15.0
+    plain = make_refiner(ckpt, iters=2).refine([img], K_IMG, [1, 2, 1], start)
+    ref = make_refiner(ckpt, iters=2, polish="dis")
+    assert ref.polish == "dis" and make_refiner(ckpt).polish == "none"  # a checkpoint without the record: off
+    res = ref.refine([img], K_IMG, [1, 2, 1], start)
+    for a, b in zip(plain.iter_poses, res.iter_poses):
+        assert torch.allclose(a, b, atol=1e-5)
+    assert torch.allclose(res.confidence, plain.confidence, atol=1e-5)
+    assert float((res.poses[:2] - plain.poses[:2]).abs().max()) > 1e-3
+    assert torch.equal(res.poses[2], torch.as_tensor(start[2])) and res.reasons[2] is not None
+    R = res.poses[:2, :3, :3]
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype).expand(2, 3, 3), atol=1e-9)
+    assert res.timings["polish"] > 0 and plain.timings["polish"] == 0.0
+    assert float(res.instance_time.sum()) <= res.timings["total"] - res.timings["setup"] + 1e-6
+    with pytest.raises(InputError, match="unknown polish"):
+        make_refiner(ckpt, polish="icp")
+
+
 def test_unusable_inputs_pass_through(ckpt):
     bad = np.stack(
         [
@@ -253,7 +294,8 @@ def demo_synthetic_errors():
     from scflow.geometry import perturb_pose, random_rotation, transform_points
     from scflow.refine import Refiner
 
-    ref = Refiner.from_checkpoint("demo", meshes=demo_models_dir(), device="cpu")
+    # The network's own accuracy: no polish (scflow.polish), which could hide a network that got worse.
+    ref = Refiner.from_checkpoint("demo", meshes=demo_models_dir(), device="cpu", polish="none")
     ids = ref.object_ids[:4]
     meshes = load_models(demo_models_dir(), ids)
     g = torch.Generator().manual_seed(12345)

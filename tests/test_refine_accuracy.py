@@ -28,7 +28,9 @@ def demo():
     from scflow.refine import Refiner
 
     ds = BopDataset(demo_dataset_dir())
-    ref = Refiner.from_checkpoint("demo", meshes=demo_models_dir(), device="cpu", cycles=CYCLES)
+    # polish="none": these tests are about the network and its inputs; the polish (scflow.polish) could hide a
+    # broken crop or K by fixing the pose after it (tests/test_polish.py tests the polish).
+    ref = Refiner.from_checkpoint("demo", meshes=demo_models_dir(), device="cpu", cycles=CYCLES, polish="none")
     assert ref.class_agnostic and ref.cfg.name == "tiny"
     return ref, ds.split("test"), ds.models_info
 

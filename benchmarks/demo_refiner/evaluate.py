@@ -2,7 +2,9 @@
 
 Initial poses: the GT perturbed under each evaluation protocol (scflow/protocols.py; `detector`: Euler
 N(0,5 deg) each, xy N(0,5 mm), z N(0,20 mm); `paper`: 15 deg / 15 / 15 / 50 mm), fixed seed. Refined with
-1..C cycles, evaluated with scflow's BOP evaluator (ADD(-S)-0.1d, BOP AR). The learning-free baseline's
+1..C cycles, then polished (scflow.polish) where the checkpoint recommends it or `--polish dis` asks (the
+network's own poses are scored too: one network run gives both rows), evaluated with scflow's BOP evaluator
+(ADD(-S)-0.1d, BOP AR). The learning-free baseline's
 results on the same split and seed (benchmarks/baselines/results.json, when present) go in the same table.
 Also plots the training log (loss and the last-iteration point error on training crops).
 
@@ -111,6 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="benchmarks/demo_refiner")
     ap.add_argument("--name", default="results")
     ap.add_argument("--protocols", default="detector,paper")
+    ap.add_argument("--polish", default=None, choices=("none", "dis"), help="default: the checkpoint's")
     ap.add_argument(
         "--baseline",
         default="benchmarks/baselines/results.json",
@@ -136,6 +139,7 @@ def main(argv=None) -> int:
                 protocol=proto,
                 cycles=c,
                 iters=args.iters,
+                polish=args.polish,
                 figures=False,
                 progress=False,
                 log=lambda m: None,
@@ -151,6 +155,8 @@ def main(argv=None) -> int:
                     "passed_through": r["passed_through"],
                     "initial": r["initial"],
                     "refined": r["refined"],
+                    "polish": r["polish"],
+                    "network": r.get("network"),
                     "ms_per_object": r["ms_per_object"],
                     "wall_s": time.perf_counter() - t0,
                 }
@@ -158,7 +164,8 @@ def main(argv=None) -> int:
             print(
                 f"{proto}, cycles {c}: ADD(-S)-0.1d {r['initial']['add_0.1d']:.3f} -> "
                 f"{r['refined']['add_0.1d']:.3f}, AR {r['initial']['ar']:.3f} -> {r['refined']['ar']:.3f}, "
-                f"{r['ms_per_object']:.1f} ms/object",
+                f"{r['ms_per_object']:.1f} ms/object"
+                + (f" (network {r['network']['add_0.1d']:.3f}, AR {r['network']['ar']:.3f})" if "network" in r else ""),
                 flush=True,
             )
     ckpt = Path(args.checkpoint)
@@ -196,8 +203,15 @@ def main(argv=None) -> int:
     base = baseline_rows(Path(args.baseline), args.split, args.noise_seed)
     for proto in args.protocols.split(","):
         for r in [r for r in runs if r["protocol"] == proto]:
+            if r["network"]:  # the same run's poses before the polish; its time is inside the polished row's
+                n = r["network"]
+                lines.append(
+                    f"| {proto} | scflow network | {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | "
+                    f"{n['add_0.1d']:.3f} | {r['initial']['ar']:.3f} | {n['ar']:.3f} | – |"
+                )
+            method = "scflow + DIS polish" if r["polish"] == "dis" else "scflow"
             lines.append(
-                f"| {proto} | scflow | {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | "
+                f"| {proto} | {method} | {r['cycles']} | {r['iters']} | {r['initial']['add_0.1d']:.3f} | "
                 f"{r['refined']['add_0.1d']:.3f} | {r['initial']['ar']:.3f} | {r['refined']['ar']:.3f} | "
                 f"{r['ms_per_object']:.1f} |"
             )

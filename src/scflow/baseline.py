@@ -168,14 +168,30 @@ def pnp_refine(
 
 
 class DisPnP:
-    """The baseline on one renderer: `refine_image(image, K, obj_ids, T)` refines an image's instances."""
+    """The baseline on one renderer: `refine_image(image, K, obj_ids, T)` refines an image's instances.
 
-    def __init__(self, models_dir: str | os.PathLike, params: Params | None = None, backend: str = "gl"):
-        from scflow.render import create_renderer
+    Either models_dir (meshes loaded and added to a new `backend` renderer on first use), or renderer and
+    points together: a renderer that already holds the meshes and a function obj_id -> (P,3) crop points
+    (how `scflow.polish` runs one round on the Refiner's renderer without loading anything twice)."""
 
+    def __init__(
+        self,
+        models_dir: str | os.PathLike | None = None,
+        params: Params | None = None,
+        backend: str = "gl",
+        renderer=None,
+        points=None,
+    ):
+        if (renderer is None) != (points is None) or (models_dir is None) == (renderer is None):
+            raise ValueError("DisPnP takes models_dir, or renderer and points together")
         self.params = params or Params()
-        self.models_dir = Path(models_dir)
-        self.renderer = create_renderer(backend, device="cpu")
+        self.models_dir = None if models_dir is None else Path(models_dir)
+        if renderer is None:
+            from scflow.render import create_renderer
+
+            renderer = create_renderer(backend, device="cpu")
+        self.renderer = renderer
+        self._points_of = points
         self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
         self.rng = np.random.default_rng(self.params.seed)
         self._points: dict[int, torch.Tensor] = {}
@@ -186,6 +202,9 @@ class DisPnP:
         from scflow.mesh import load_mesh
 
         for o in sorted({int(i) for i in obj_ids} - set(self._points)):
+            if self._points_of is not None:  # the caller's renderer holds the mesh already
+                self._points[o] = self._points_of(o).cpu()
+                continue
             mesh = load_mesh(model_path(self.models_dir, o))
             self.renderer.add_mesh(o, mesh)
             self._points[o] = torch.from_numpy(mesh.sample_points(1000, seed=0))
@@ -219,8 +238,8 @@ class DisPnP:
             ct = crop_transform(pts[sel], Tl, Kt[sel], S, scale=p.crop_scale)
             real = crop_images(img.double(), ct.M, S, pad=0.5).float()  # (n,3,S,S), grey outside the image
             ren = self.renderer.render([obj_ids[i] for i in live], Tl.float(), ct.K_crop.float(), (S, S), xyz=False)
-            X = depth_to_object_points(ren.depth.double(), ct.K_crop, Tl).numpy()
-            rgb, mask = ren.rgb.numpy(), ren.mask.numpy()
+            X = depth_to_object_points(ren.depth.cpu().double(), ct.K_crop, Tl).numpy()
+            rgb, mask = ren.rgb.cpu().numpy(), ren.mask.cpu().numpy()
             real_np = real.permute(0, 2, 3, 1).numpy()
             Ms = ct.M.numpy()
             before = T[live].copy()

@@ -5,7 +5,9 @@ evaluation protocol (`scflow.protocols`; default `detector`: Euler angles N(0, 5
 z N(0, 20 mm); `paper`: the paper's training noise 15 deg / 15 / 15 / 50 mm; fixed seed), refines them with the
 demo checkpoint, evaluates initial and refined poses with `eval.api.evaluate`, and writes to `out_dir`:
 init.csv, refined.csv, report_init.json, report_refined.json, summary.json and one PNG per image
-(contours at the initial pose in red and at the refined pose in green, plus per-iteration strips). With
+(contours at the initial pose in red and at the refined pose in green, plus per-iteration strips). Where
+the refiner polishes (scflow.polish, the demo checkpoint's default), the network's own poses are scored too
+(network.csv, report_network.json) and get their own row. With
 `baseline=True` the learning-free DIS-flow + PnP loop (scflow.baseline) refines the same initial poses
 (baseline.csv, report_baseline.json) and gets a row in the table; `format_comparison` puts several protocols'
 runs side by side (what `scflow demo` prints).
@@ -48,11 +50,16 @@ def _metric(report: dict, *names: str) -> float | None:
 
 
 def format_table(
-    rep_init: dict, rep_ref: dict, ms_per_object: float, protocol: str | None = None, baseline: tuple | None = None
+    rep_init: dict,
+    rep_ref: dict,
+    ms_per_object: float,
+    protocol: str | None = None,
+    baseline: tuple | None = None,
+    network: dict | None = None,
 ) -> str:
     """The demo's short result table: ADD(-S)-0.1d (%), AR and ms per object for initial/refined poses
-    (and the baseline's, `baseline` = (report, ms_per_object)), and (with `protocol`) a last line naming the
-    noise of the initial poses."""
+    (and the network's before the polish, `network` = its report, and the baseline's, `baseline` = (report,
+    ms_per_object)), and (with `protocol`) a last line naming the noise of the initial poses."""
 
     def pct(v):
         return "   n/a" if v is None else f"{100 * v:6.1f}"
@@ -61,7 +68,10 @@ def format_table(
         return "   n/a" if v is None else f"{v:6.3f}"
 
     lines = [f"{'poses':10s} {'ADD(-S)-0.1d %':>15s} {'AR':>7s} {'ms/object':>10s}"]
-    rows = [("initial", rep_init, None), ("refined", rep_ref, ms_per_object)]
+    rows = [("initial", rep_init, None)]
+    if network is not None:
+        rows.append(("network", network, None))
+    rows.append(("refined", rep_ref, ms_per_object))
     if baseline is not None:
         rows.append(("DIS+PnP", baseline[0], baseline[1]))
     for name, rep, ms in rows:
@@ -90,13 +100,15 @@ def run_demo(
     protocol: str = DEMO_PROTOCOL,
     baseline: bool = False,
     log_table: bool = True,
+    polish: str | None = None,
 ) -> dict:
     """Run the demo end to end; returns a summary dict (also written as summary.json).
 
     dataset_dir: a BOP dataset with GT to run on instead of the demo split (built on first use).
     protocol: the initial-pose noise, a name of `scflow.protocols.PROTOCOLS` ("detector" or "paper").
     baseline: also refine the same initial poses with the learning-free baseline (scflow.baseline).
-    log_table: log the result table (the CLI prints one table for all its protocols instead)."""
+    log_table: log the result table (the CLI prints one table for all its protocols instead).
+    polish: "none" | "dis" (scflow.polish), default the checkpoint's recommendation."""
     import time
 
     from scflow.bop.dataset import BopDataset
@@ -115,7 +127,9 @@ def run_demo(
         models = demo_models_dir()
     else:
         models = Path(dataset_dir) / "models"
-    refiner = Refiner.from_checkpoint(checkpoint, meshes=models, device=device, iters=iters, cycles=cycles)
+    refiner = Refiner.from_checkpoint(
+        checkpoint, meshes=models, device=device, iters=iters, cycles=cycles, polish=polish
+    )
     root = Path(demo_dataset_dir() if dataset_dir is None else dataset_dir)
     dataset = BopDataset(root)
     split = dataset.split(split_name)
@@ -128,11 +142,19 @@ def run_demo(
     init = perturbed_initial_poses(split, protocol, seed, info)
     write_results_csv(out / "init.csv", init)
     refined, summary = refine_estimates(
-        refiner, split, init, progress=progress, where=str(out / "init.csv"), warn=log, keep_iterations=figures
+        refiner, split, init, progress=progress, where=str(out / "init.csv"), warn=log, keep_iterations=True
     )
     write_results_csv(out / "refined.csv", refined)
     rep_init = evaluate(root, split_name, init, out_json=out / "report_init.json")
     rep_ref = evaluate(root, split_name, refined, out_json=out / "report_refined.json")
+    rep_net = None
+    if refiner.polish != "none":  # the network's last pose of every row, before the polish: no extra work
+        from dataclasses import replace
+
+        last = {r: ip[-1] for r, ip in summary["iter_poses"].items()}
+        net = [replace(e, R=last[r][:3, :3].copy(), t=last[r][:3, 3].copy()) for r, e in enumerate(refined)]
+        write_results_csv(out / "network.csv", net)
+        rep_net = evaluate(root, split_name, net, out_json=out / "report_network.json")
     base = None
     if baseline:
         base = _run_baseline(split, models, init, out, log)
@@ -141,7 +163,12 @@ def run_demo(
     if figures:
         n_fig = write_figures(out, refiner, split, init, refined, summary["iter_poses"])
     table = format_table(
-        rep_init, rep_ref, summary["ms_per_object"], protocol, None if base is None else (base["report"], base["ms"])
+        rep_init,
+        rep_ref,
+        summary["ms_per_object"],
+        protocol,
+        None if base is None else (base["report"], base["ms"]),
+        rep_net,
     )
     result = {
         "dataset": str(root),
@@ -157,11 +184,14 @@ def run_demo(
         "stages_s": summary["stages_s"],
         "iters": refiner.iters,
         "cycles": refiner.cycles,
+        "polish": refiner.polish,
         "initial": {"add_0.1d": _metric(rep_init, "add_0.1d"), "ar": _metric(rep_init, "ar")},
         "refined": {"add_0.1d": _metric(rep_ref, "add_0.1d"), "ar": _metric(rep_ref, "ar")},
         "figures": n_fig,
         "wall_s": time.perf_counter() - t_start,
     }
+    if rep_net is not None:
+        result["network"] = {"add_0.1d": _metric(rep_net, "add_0.1d"), "ar": _metric(rep_net, "ar")}
     if base is not None:
         result["baseline"] = {
             "method": "DIS flow + RANSAC-PnP (scflow.baseline), 3 rounds",
@@ -172,7 +202,8 @@ def run_demo(
     write_json_atomic(out / "summary.json", _jsonable(result))
     if log_table:
         log(table)
-    extra = ", baseline.csv, report_baseline.json" if base is not None else ""
+    extra = ", network.csv, report_network.json" if rep_net is not None else ""
+    extra += ", baseline.csv, report_baseline.json" if base is not None else ""
     log(
         f"wrote {out}/init.csv, refined.csv, report_init.json, report_refined.json{extra} and {n_fig} pictures "
         f"({result['wall_s']:.0f} s)"
@@ -204,13 +235,16 @@ def format_comparison(results: list[dict]) -> str:
         r = "   n/a" if ar is None else f"{ar:6.3f}"
         return f"{a} {r} {'-' if ms is None else f'{ms:.1f}':>7s}"
 
-    head = f"{'':22s}" + "".join(f" | {r['protocol'] + ' noise':^21s}" for r in results)
-    sub = f"{'poses':22s}" + "".join(f" | {'ADD %':>6s} {'AR':>6s} {'ms/obj':>7s}" for _ in results)
+    head = f"{'':26s}" + "".join(f" | {r['protocol'] + ' noise':^21s}" for r in results)
+    sub = f"{'poses':26s}" + "".join(f" | {'ADD %':>6s} {'AR':>6s} {'ms/obj':>7s}" for _ in results)
     c = results[0].get("cycles", 1)
-    rows = [
-        ("initial", [cell(r["initial"]) for r in results]),
-        (f"scflow ({c} cycle{'s' if c != 1 else ''})", [cell(r["refined"], r["ms_per_object"]) for r in results]),
-    ]
+    cyc = f"{c} cycle{'s' if c != 1 else ''}"
+    rows = [("initial", [cell(r["initial"]) for r in results])]
+    if any("network" in r for r in results):
+        rows.append((f"scflow network ({cyc})", [cell(r.get("network")) for r in results]))
+        rows.append(("+ DIS polish (1 round)", [cell(r["refined"], r["ms_per_object"]) for r in results]))
+    else:
+        rows.append((f"scflow ({cyc})", [cell(r["refined"], r["ms_per_object"]) for r in results]))
     if any("baseline" in r for r in results):
         rows.append(
             (
@@ -218,7 +252,7 @@ def format_comparison(results: list[dict]) -> str:
                 [cell(r.get("baseline"), (r.get("baseline") or {}).get("ms_per_object")) for r in results],
             )
         )
-    lines = [head, sub] + [f"{n:22s}" + "".join(f" | {x}" for x in cells) for n, cells in rows]
+    lines = [head, sub] + [f"{n:26s}" + "".join(f" | {x}" for x in cells) for n, cells in rows]
     lines += [describe_protocol(r["protocol"]) for r in results]
     return "\n".join(lines)
 

@@ -36,13 +36,14 @@ DIAMETER_TOLERANCE = 0.05
 class RefineResult:
     """Output of `Refiner.refine` for N instances (all tensors on CPU).
 
-    poses (N,4,4) float64: refined poses, the input pose unchanged where `usable` is False;
-    iter_poses: iters*cycles tensors (N,4,4), the pose after each iteration (cycle-major);
-    confidence (N,) float in [0,1] (0 for passed-through instances); usable (N,) bool;
+    poses (N,4,4) float64: refined poses (after the polish when the Refiner has one), the input pose
+    unchanged where `usable` is False;
+    iter_poses: iters*cycles tensors (N,4,4), the network's pose after each iteration (cycle-major);
+    confidence (N,) float in [0,1] of the network's last pose (0 for passed-through instances); usable (N,) bool;
     reasons: None or a one-line reason for each passed-through instance;
     instance_time (N,) seconds: each instance's share of its chunk's wall time (sums to the total);
     timings: seconds per stage: "setup" (first use of an object: mesh loading, renderer upload; not in
-    instance_time), "check" (input conversion and checks), "crop", "render", "network", "total".
+    instance_time), "check" (input conversion and checks), "crop", "render", "network", "polish", "total".
     """
 
     poses: Tensor
@@ -187,6 +188,8 @@ class Refiner:
     on the cpu preset on a 2-core CPU, benchmarks/results/speed_compile.md; the first call of each new
     batch shape pays a compile of seconds). Needs a C++ toolchain on CPU (Triton on CUDA): if
     compiling fails the Refiner warns once and stays eager.
+    polish: "none" | "dis" (one learning-free DIS + RANSAC-PnP round from the network's pose, scflow.polish);
+    default: the checkpoint's recommendation (`polish.default_mode`), else "none".
     """
 
     def __init__(
@@ -207,7 +210,10 @@ class Refiner:
         precision: str = "fp32",
         channels_last: bool = False,
         compile: bool = False,
+        polish: str | None = None,
     ):
+        from scflow import polish as polish_stage
+
         self.device = resolve_device(device)
         self.precision = check_precision(precision, self.device)
         self.channels_last = bool(channels_last)
@@ -230,6 +236,8 @@ class Refiner:
         self.crop_size = int(getattr(model_cfg, "crop_size", 256))
         self.batch_size = chunk_size(batch_size, self.crop_size, memory_budget_mb)
         self.crop_scale = float(crop_scale)
+        self.polish = polish_stage.check_mode(polish if polish is not None else polish_stage.default_mode(meta))
+        self._polisher = None
         self.n_points = int(n_points)
         self._meshes = meshes if isinstance(meshes, Mapping) else None
         self._models_dir = None if isinstance(meshes, Mapping) else Path(meshes)
@@ -386,7 +394,7 @@ class Refiner:
         poses: (N,4,4) initial model->camera poses (mm); image_index: N indices into images (default all 0).
         """
         t_start = time.perf_counter()
-        timings = {"setup": 0.0, "check": 0.0, "crop": 0.0, "render": 0.0, "network": 0.0}
+        timings = {"setup": 0.0, "check": 0.0, "crop": 0.0, "render": 0.0, "network": 0.0, "polish": 0.0}
         iters = int(iters or self.iters)
         cycles = int(cycles or self.cycles)
         imgs = [_as_image(images)] if _is_single_image(images) else [_as_image(im) for im in images]
@@ -444,6 +452,12 @@ class Refiner:
             conf[sel_t] = conf_c.double()
             inst_time[sel_t] = dt / len(sel)
             pos += len(sel)
+        if self.polish == "dis" and todo:
+            t0 = time.perf_counter()
+            out = self._polish(imgs, Ki, obj_ids, out, idx, todo)
+            dt = time.perf_counter() - t0
+            timings["polish"] = dt
+            inst_time[torch.tensor(todo)] += dt / len(todo)
         # Checking is spread over all instances, passed-through ones included.
         if N:
             inst_time += timings["check"] / N
@@ -502,6 +516,14 @@ class Refiner:
             per_iter += [p.detach().double().cpu() for p in poses]
             T = poses[-1].detach().float()
         return per_iter[-1], per_iter, conf
+
+    def _polish(self, imgs, Ki, obj_ids, poses, idx, live) -> Tensor:
+        """One DIS + PnP round (scflow.polish) on the CPU copies of the images -> (N,4,4) float64."""
+        if self._polisher is None:
+            from scflow.polish import Polisher
+
+            self._polisher = Polisher(self.renderer, self.points)
+        return self._polisher(imgs, Ki, obj_ids, poses, idx, live)
 
     def _network(self, real, rgb, depth, K, T, oidx, iters):
         """The model call; a compiled update block that cannot be built here falls back to eager once."""
@@ -589,7 +611,7 @@ def refine_estimates(
             raise InputError(f"{where}: row {by_image[(s, im)][0] + 1}", f"scene {s} image {im} is not in the split")
     out = list(estimates)
     image_time: dict[tuple[int, int], float] = {}
-    n_pass, stage = 0, {"setup": 0.0, "check": 0.0, "crop": 0.0, "render": 0.0, "network": 0.0}
+    n_pass, stage = 0, {"setup": 0.0, "check": 0.0, "crop": 0.0, "render": 0.0, "network": 0.0, "polish": 0.0}
     iter_poses: dict[int, np.ndarray] = {}
     confidence: dict[int, float] = {}
     per_call = images_per_call or max(1, refiner.batch_size)

@@ -278,7 +278,8 @@ def make_refiner(checkpoint: str | os.PathLike = "demo", meshes: Mapping | None 
 
     The checkpoint must be class-agnostic (the default of `scflow train`; the shipped demo refiner): a
     per-class one has a pose head per trained object id and cannot take meshes by label. kw: Refiner's
-    (iters, cycles, batch_size, memory_budget_mb, precision, channels_last, compile, renderer)."""
+    (iters, cycles, batch_size, memory_budget_mb, precision, channels_last, compile, renderer,
+    polish)."""
     from scflow.checkpoint import load_model_for_inference
     from scflow.refine import Refiner
     from scflow.runtime import resolve_device

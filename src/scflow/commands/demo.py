@@ -31,6 +31,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cycles", type=int, default=None, help="refinement cycles (default: the checkpoint's recommended, else 1)"
     )
+    p.add_argument(
+        "--polish",
+        default=None,
+        choices=("none", "dis"),
+        help="after the network: dis = one DIS flow + RANSAC-PnP round from its pose, none = the network's pose "
+        "(default: the checkpoint's recommendation; demo: dis, and the table shows the network's row too)",
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the pictures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_threads_argument(p)
@@ -64,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 iters=args.iters,
                 cycles=args.cycles,
+                polish=args.polish,
                 figures=not args.no_figures and i == 0,
                 progress=not args.no_progress,
                 protocol=proto,

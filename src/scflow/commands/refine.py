@@ -79,6 +79,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="re-render at the refined pose and run again C times (default: the checkpoint's recommended, else 1)",
     )
+    p.add_argument(
+        "--polish",
+        default=None,
+        choices=("none", "dis"),
+        help="after the network: dis = one learning-free DIS flow + RANSAC-PnP round from its pose (CPU, OpenCV), "
+        "none = the network's pose (default: the checkpoint's recommendation; demo: dis)",
+    )
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default auto)")
     p.add_argument("--batch-size", type=int, default=16, help="instances per network call (default 16)")
     p.add_argument(
@@ -178,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         precision=getattr(args, "precision", "fp32"),
         channels_last=getattr(args, "channels_last", False),
         compile=getattr(args, "compile", False),
+        polish=getattr(args, "polish", None),
     )
     mine = [estimates[r] for r in rows] if spec is not None else estimates
     novel = refiner.check_objects([e.obj_id for e in mine], warn=lambda m: print(m, file=sys.stderr))
@@ -193,10 +201,11 @@ def run(args: argparse.Namespace) -> int:
     write_results_csv(out_path, refined)
     merged = sh.finish_launched(args.out, spec, init) if spec is not None and spec.launched else None
     st = summary["stages_s"]
+    polish = f", polish {st['polish']:.2f} s" if refiner.polish != "none" else ""
     print(
         f"refined {summary['refined']} of {summary['instances']} instances in {summary['images']} images "
         f"({summary['ms_per_object']:.1f} ms/object; crop {st['crop']:.2f} s, render {st['render']:.2f} s, "
-        f"network {st['network']:.2f} s) on {refiner.device}"
+        f"network {st['network']:.2f} s{polish}) on {refiner.device}"
         f"{f' ({threads} thread(s))' if refiner.device.type == 'cpu' else ''}"
         f"{f' (shard {spec})' if spec else ''} -> {out_path}",
         file=sys.stderr,

@@ -127,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
         precision=args.precision,
         channels_last=args.channels_last,
         compile=args.compile,
+        polish=getattr(args, "polish", None),
     )
     results = si.refine_image(image, K, meshes, initial, refiner=refiner, ids=ids)
     seconds = time.perf_counter() - t0

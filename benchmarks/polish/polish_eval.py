@@ -1,0 +1,252 @@
+"""Why scflow polishes the network's pose, and how the polish's settings were chosen (`scflow.polish`).
+
+Two measurements, both with the shipped demo refiner (network weights as shipped, its 2 cycles):
+
+- `fixed_point`: every GT instance of a split (up to --limit) is given to the refiner AT its GT pose. A refiner
+  that is precise stays there. The error along the camera ray after each cycle (mean = bias, std = precision)
+  and after the polish, per object.
+- `choose`: the polish's settings, chosen on the `val` split of the own data (never on a test split): the
+  network refines the detector-protocol initial poses (seed 123) once, then each candidate `Params` polishes
+  those poses; ADD(-S)-0.1d, AR, ADD(-S)-0.05d and CPU ms per object of each.
+- `cycles`: on the same `val` split, both protocols, 1-3 network cycles each without and with the polish
+  (the shipped settings): how many cycles the polished refiner should run.
+
+    python benchmarks/polish/polish_eval.py fixed_point --data /work/data/demo_synth --name own
+    python benchmarks/polish/polish_eval.py fixed_point --data /work/data/foreign --name foreign
+    python benchmarks/polish/polish_eval.py choose --data /work/data/demo_synth
+    python benchmarks/polish/polish_eval.py cycles --data /work/data/demo_synth
+
+Results merge into benchmarks/polish/results.json and .md (written atomically). The test-split numbers
+(network alone and polished, both protocols) are those of benchmarks/demo_refiner/evaluate.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+HERE = Path(__file__).resolve().parent
+CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless named)
+    "baseline settings, 1 round": {},
+    "2 rounds": {"iters": 2},
+    "crop 320": {"crop_size": 320},
+    "crop 384": {"crop_size": 384},
+    "crop 448": {"crop_size": 448},
+    "crop scale 1.1": {"crop_scale": 1.1},
+    "crop 320, scale 1.1": {"crop_size": 320, "crop_scale": 1.1},
+    "reprojection 2 px": {"reproj_px": 2.0},
+    "render blur 0.5 px": {"render_blur_px": 0.5},
+    "forward-backward 1 px": {"fb_px": 1.0},
+    "forward-backward 0.5 px": {"fb_px": 0.5},
+    "forward-backward 1 px, crop 320": {"fb_px": 1.0, "crop_size": 320},
+    "baseline settings, RANSAC seed 1": {"seed": 1},
+    "forward-backward 1 px, RANSAC seed 1": {"fb_px": 1.0, "seed": 1},
+}
+
+
+def gt_rows(split, limit: int | None):
+    from scflow.bop.results import PoseEstimate
+
+    rows = [
+        PoseEstimate(scene_id=s, im_id=im, obj_id=g.obj_id, score=1.0, R=np.asarray(g.R), t=np.asarray(g.t), time=-1)
+        for s in split.scene_ids
+        for im in split.image_ids(s)
+        for g in split.gt(s, im)
+    ]
+    return rows[:: max(1, len(rows) // limit)] if limit else rows
+
+
+def fixed_point(args) -> dict:
+    from scflow.bop.dataset import BopDataset
+    from scflow.polish import Polisher
+    from scflow.refine import Refiner, refine_estimates
+
+    ds = BopDataset(args.data)
+    split = ds.split("test")
+    rows = gt_rows(split, args.limit)
+    ref = Refiner.from_checkpoint(args.checkpoint, meshes=ds.models_dir, device="cpu", polish="none")
+    _, summ = refine_estimates(ref, split, rows, progress=False, keep_iterations=True)
+    last = torch.from_numpy(np.stack([summ["iter_poses"][i][-1] for i in range(len(rows))]))
+    keys = sorted({(r.scene_id, r.im_id) for r in rows})
+    images = [torch.from_numpy(split.rgb(*k)).permute(2, 0, 1).float() / 255.0 for k in keys]
+    K = torch.stack([torch.as_tensor(np.asarray(split.camera(*k)[0], np.float64)) for k in keys])
+    index = torch.tensor([keys.index((r.scene_id, r.im_id)) for r in rows])
+    ids = [int(r.obj_id) for r in rows]
+    pol = Polisher(ref.renderer, ref.points)(images, K, ids, last, index, list(range(len(rows))))
+    it = summ["iter_poses"]
+    stages = {
+        "network, cycle 1": np.stack([it[i][ref.iters - 1][:3, 3] for i in range(len(rows))]),
+        f"network, cycle {ref.cycles}": last[:, :3, 3].numpy(),
+        "network + polish": pol[:, :3, 3].numpy(),
+    }
+    t_gt = np.stack([np.asarray(r.t, np.float64).reshape(3) for r in rows])
+    ray = t_gt / np.linalg.norm(t_gt, axis=1, keepdims=True)
+    out: dict = {"instances": len(rows), "per_object": {}, "all": {}}
+    for name, t in stages.items():
+        e = ((t - t_gt) * ray).sum(1)
+        out["all"][name] = {
+            "mean_mm": float(e.mean()),
+            "std_mm": float(e.std()),
+            "median_abs_mm": float(np.median(abs(e))),
+        }
+        for o in sorted(set(ids)):
+            m = np.array(ids) == o
+            out["per_object"].setdefault(str(o), {"n": int(m.sum())})[name] = {
+                "mean_mm": float(e[m].mean()),
+                "std_mm": float(e[m].std()),
+            }
+    return out
+
+
+def choose(args) -> dict:
+    from scflow.baseline import Params
+    from scflow.baseline import refine_estimates as dis_pnp
+    from scflow.bop.dataset import BopDataset
+    from scflow.eval.api import evaluate
+    from scflow.protocols import perturbed_initial_poses
+    from scflow.refine import Refiner, refine_estimates
+
+    ds = BopDataset(args.data)
+    split = ds.split("val")
+
+    def score(rows) -> dict:
+        o = evaluate(args.data, "val", rows, vsd="auto")["overall"]
+        return {k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")}
+
+    init = perturbed_initial_poses(split, "detector", 123, ds.models_info)
+    ref = Refiner.from_checkpoint(args.checkpoint, meshes=ds.models_dir, device="cpu", polish="none")
+    net, _ = refine_estimates(ref, split, init, progress=False)
+    res = {"instances": len(init), "initial": score(init), "network": score(net), "candidates": {}}
+    for name, kw in CANDIDATES.items():
+        if args.only and name not in args.only.split(";"):
+            continue
+        params = dataclasses.replace(Params(iters=1), **kw)
+        rows, s = dis_pnp(split, ds.models_dir, net, params, log=lambda *a, **k: None)
+        res["candidates"][name] = {**score(rows), "params": kw, "cpu_ms_per_object": s["cpu_ms_per_object"]}
+        print(name, res["candidates"][name], flush=True)
+    return res
+
+
+def cycles(args) -> dict:
+    from scflow.bop.dataset import BopDataset
+    from scflow.eval.api import evaluate
+    from scflow.protocols import perturbed_initial_poses
+    from scflow.refine import Refiner, refine_estimates
+
+    ds = BopDataset(args.data)
+    split = ds.split("val")
+    res: dict = {"runs": {}}
+    for proto in ("detector", "paper"):
+        init = perturbed_initial_poses(split, proto, 123, ds.models_info)
+        res["instances"] = len(init)
+        for c in (1, 2, 3):
+            for polish in ("none", "dis"):
+                ref = Refiner.from_checkpoint(
+                    args.checkpoint, meshes=ds.models_dir, device="cpu", cycles=c, polish=polish
+                )
+                rows, _ = refine_estimates(ref, split, init, progress=False)
+                o = evaluate(args.data, "val", rows, vsd="auto")["overall"]
+                res["runs"][f"{proto}|{c}|{polish}"] = {k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")}
+                print(proto, c, polish, res["runs"][f"{proto}|{c}|{polish}"], flush=True)
+    return res
+
+
+def report(doc: dict) -> str:
+    from scflow.polish import POLISH_PARAMS
+
+    lines = ["# The polish stage (`scflow.polish`): why, and its settings (`polish_eval.py`)", ""]
+    for name, r in doc.items():
+        if name in ("choose", "cycles"):
+            continue
+        lines += [
+            f"## Started at the GT pose: {name} ({r['instances']} instances; {r['hardware']['cpu']}, CPU)",
+            "",
+            "Error along the camera ray (mm, + = too far): mean (bias) ± std (precision) per object.",
+            "",
+            "| object | n | " + " | ".join(r["all"]) + " |",
+            "|---|---|" + "---|" * len(r["all"]),
+        ]
+        for o, v in r["per_object"].items():
+            cells = " | ".join(f"{v[s]['mean_mm']:+.1f} ± {v[s]['std_mm']:.1f}" for s in r["all"])
+            lines.append(f"| {o} | {v['n']} | {cells} |")
+        cells = " | ".join(
+            f"{a['mean_mm']:+.1f} ± {a['std_mm']:.1f} (median abs {a['median_abs_mm']:.1f})" for a in r["all"].values()
+        )
+        lines += [f"| all | {r['instances']} | {cells} |", ""]
+    if "choose" in doc:
+        c = doc["choose"]
+        lines += [
+            f"## Settings, chosen on the own data's `val` split ({c['instances']} instances, detector protocol, "
+            f"seed 123; {c['hardware']['cpu']}, CPU)",
+            "",
+            f"Initial {c['initial']['add_0.1d']:.3f} (AR {c['initial']['ar']:.3f}); the network alone "
+            f"{c['network']['add_0.1d']:.3f} (AR {c['network']['ar']:.3f}, "
+            f"ADD(-S)-0.05d {c['network']['add_0.05d']:.3f}).",
+            "",
+            "| polish | ADD(-S)-0.1d | AR | ADD(-S)-0.05d | CPU ms/object |",
+            "|---|---|---|---|---|",
+        ]
+        for name, v in c["candidates"].items():
+            lines.append(
+                f"| {name} | {v['add_0.1d']:.3f} | {v['ar']:.3f} | {v['add_0.05d']:.3f} | "
+                f"{v['cpu_ms_per_object']:.0f} |"
+            )
+        lines += ["", f"Shipped (`scflow.polish.POLISH_PARAMS`): {dataclasses.asdict(POLISH_PARAMS)}.", ""]
+    if "cycles" in doc:
+        c = doc["cycles"]
+        lines += [
+            f"## Network cycles before the polish, on the own data's `val` split ({c['instances']} instances per "
+            f"protocol, seed 123; {c['hardware']['cpu']}, CPU)",
+            "",
+            "ADD(-S)-0.1d (BOP AR).",
+            "",
+            "| protocol | cycles | network alone | network + polish |",
+            "|---|---|---|---|",
+        ]
+        for key, v in c["runs"].items():
+            proto, cyc, polish = key.split("|")
+            if polish == "none":
+                w = c["runs"][f"{proto}|{cyc}|dis"]
+                lines.append(
+                    f"| {proto} | {cyc} | {v['add_0.1d']:.3f} ({v['ar']:.3f}) | {w['add_0.1d']:.3f} ({w['ar']:.3f}) |"
+                )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=("fixed_point", "choose", "cycles"))
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--name", default=None, help="row name of fixed_point (e.g. own, foreign)")
+    ap.add_argument("--checkpoint", default="demo")
+    ap.add_argument("--limit", type=int, default=140, help="fixed_point: about this many GT instances")
+    ap.add_argument("--only", default=None, help="choose: candidate names separated by ';'")
+    ap.add_argument("--out", default=str(HERE / "results"))
+    args = ap.parse_args(argv)
+    import cv2
+
+    from scflow.hardware import describe
+    from scflow.io_utils import write_json_atomic, write_text_atomic
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    t0 = time.time()
+    res = {"fixed_point": fixed_point, "choose": choose, "cycles": cycles}[args.what](args)
+    res.update(wall_s=time.time() - t0, hardware=describe(), data=args.data, checkpoint=args.checkpoint)
+    out = Path(args.out)
+    doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
+    doc[args.what if args.what != "fixed_point" else (args.name or Path(args.data).name)] = res
+    write_json_atomic(out.with_suffix(".json"), doc)
+    write_text_atomic(out.with_suffix(".md"), report(doc))
+    print(report(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,92 @@
+"""Polish: one learning-free DIS-flow + RANSAC-PnP round from the network's pose (the optional last stage).
+
+pipeline: ... -> recurrent update with pose-induced lookup -> pose -> **polish** -> results CSV
+
+Why a classical round after the network (measured in `benchmarks/polish/`, shipped demo refiner):
+- started at the GT pose, the network moves objects 7-13 mm (std) along the camera ray: its depth has a
+  precision floor set by its coarse (1/8 resolution) flow;
+- on images another renderer made over photographs it is also biased, 2-11 mm too close;
+- OpenCV's DIS flow between the render at the network's pose and the image is sub-pixel wherever the object
+  has texture and shares neither error, but from a detector's pose it often starts outside its basin (the
+  baseline alone, three rounds, stays below the network). The network brings the pose into that basin; one
+  round of `scflow.baseline` from there polishes it. More rounds drift: three were worse than one on both
+  held-out splits.
+
+The round is `scflow.baseline.DisPnP` with `POLISH_PARAMS` on the Refiner's own renderer and crop points.
+An instance whose PnP fails (too few matches or inliers, or a pose off the image) keeps the network's pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from scflow.errors import InputError
+
+MODES = ("none", "dis")
+
+
+def _polish_params():
+    from scflow.baseline import Params
+
+    # One round; a stricter forward-backward check than the baseline's 2 px. Chosen on the own data's val
+    # split, never a test split (benchmarks/polish/results.md): 0.658 -> 0.702 ADD(-S)-0.1d at the same cost,
+    # where larger crops (320-448 px) gave 0.667-0.690 at 1.5-3x the cost and two rounds 0.651.
+    return Params(iters=1, fb_px=1.0)
+
+
+POLISH_PARAMS = _polish_params()
+
+
+def check_mode(mode: str) -> str:
+    """'none' | 'dis' -> itself; anything else raises InputError."""
+    if mode not in MODES:
+        raise InputError("polish", f"unknown polish {mode!r} (known: {', '.join(MODES)})")
+    return mode
+
+
+def default_mode(meta) -> str:
+    """The polish a checkpoint recommends (meta.extra["inference"]["polish"], written at export from
+    measured held-out accuracy), else 'none'."""
+    extra = getattr(meta, "extra", None) or {}
+    inf = extra.get("inference") if isinstance(extra, dict) else None
+    mode = inf.get("polish", "none") if isinstance(inf, dict) else "none"
+    return mode if mode in MODES else "none"
+
+
+class Polisher:
+    """One DIS + RANSAC-PnP round per instance, image by image, on a renderer that holds the meshes.
+
+    renderer: a `scflow.render` renderer with every object added; points: obj_id -> (P,3) crop points (the
+    Refiner's, so that the crop is the one the network saw); params: `scflow.baseline.Params` (default
+    POLISH_PARAMS; iters is forced to 1)."""
+
+    def __init__(self, renderer, points, params=None):
+        from scflow.baseline import DisPnP
+
+        self.dis_pnp = DisPnP(params=replace(params or POLISH_PARAMS, iters=1), renderer=renderer, points=points)
+
+    def __call__(
+        self, images: list[Tensor], K: Tensor, obj_ids: list[int], poses: Tensor, image_index: Tensor, live: list[int]
+    ) -> Tensor:
+        """images: I (3,H,W) float tensors in [0,1]; K (I,3,3); obj_ids N; poses (N,4,4) float64 CPU;
+        image_index (N,) long; live: the instances to polish -> (N,4,4) float64, the others unchanged."""
+        import cv2
+
+        out = poses.clone()
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # DIS per crop is small; OpenCV's pool only competes with torch's threads
+        try:
+            for im in sorted({int(image_index[i]) for i in live}):
+                rows = [i for i in live if int(image_index[i]) == im]
+                u8 = (images[im].permute(1, 2, 0).clamp(0, 1) * 255.0).round().to(torch.uint8).cpu().numpy()
+                T, _, _ = self.dis_pnp.refine_image(
+                    u8, K[im].cpu().numpy().astype(np.float64), [obj_ids[i] for i in rows], poses[rows].numpy()
+                )
+                out[rows] = torch.from_numpy(T)
+        finally:
+            cv2.setNumThreads(threads)
+        return out

@@ -1,0 +1,94 @@
+"""The polish stage (scflow/polish.py): one learning-free DIS + RANSAC-PnP round after the network."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from scflow.errors import InputError
+from scflow.polish import MODES, Polisher, check_mode, default_mode
+
+
+@pytest.fixture(scope="module")
+def offset_gt():
+    """The first 6 images of the shipped demo split (our renderer, procedural backgrounds): every GT pose
+    pushed 12 mm along its viewing ray and turned 1.5 deg about a random axis (a refined pose's typical
+    error), and one polish round from there -> (gt, start, polished, model points (N,P,3), diameters)."""
+    from scflow.assets import demo_dataset_dir
+    from scflow.bop.dataset import BopDataset
+    from scflow.bop.models import load_models
+    from scflow.geometry import axis_angle_to_matrix
+    from scflow.render import create_renderer
+
+    ds = BopDataset(demo_dataset_dir())
+    split = ds.split("test")
+    keys = [(s, im) for s in split.scene_ids for im in split.image_ids(s)][:6]
+    gts = [(k, g) for k in keys for g in split.gt(*k)]
+    ids = [g.obj_id for _, g in gts]
+    meshes = load_models(ds.models_dir, sorted(set(ids)))
+    renderer = create_renderer("auto", device="cpu")
+    for o, m in meshes.items():
+        renderer.add_mesh(o, m)
+    pts = {o: torch.from_numpy(m.sample_points(1000, seed=0)) for o, m in meshes.items()}
+    T = torch.eye(4, dtype=torch.float64).repeat(len(gts), 1, 1)
+    for i, (_, g) in enumerate(gts):
+        T[i, :3, :3] = torch.as_tensor(np.asarray(g.R, np.float64).reshape(3, 3))
+        T[i, :3, 3] = torch.as_tensor(np.asarray(g.t, np.float64).reshape(3))
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(len(gts), 3, generator=g, dtype=torch.float64), dim=1)
+    T0 = T.clone()
+    T0[:, :3, :3] = axis_angle_to_matrix(axis * np.radians(1.5)) @ T[:, :3, :3]
+    T0[:, :3, 3] += 12.0 * torch.nn.functional.normalize(T[:, :3, 3], dim=1)
+    images = [torch.from_numpy(split.rgb(*k)).permute(2, 0, 1).float() / 255.0 for k in keys]
+    K = torch.stack([torch.as_tensor(np.asarray(split.camera(*k)[0], np.float64)) for k in keys])
+    index = torch.tensor([keys.index(k) for k, _ in gts])
+    out = Polisher(renderer, pts.__getitem__)(images, K, ids, T0, index, list(range(len(gts))))
+    diam = torch.tensor([meshes[o].diameter for o in ids], dtype=torch.float64)
+    return T, T0, out, torch.stack([pts[o].double() for o in ids]), diam
+
+
+def test_one_round_takes_most_of_a_depth_error_back(offset_gt):
+    """Median error along the ray 12 mm -> measured 5.8 mm (27 instances; 6.1 with the baseline's 2 px
+    forward-backward check); the bar is 8 mm, and no polish leaves 12. The flow is OpenCV's DIS between the
+    render at the start pose and the image, the PnP OpenCV's: this is the shipped stage, not a stand-in."""
+    T, T0, out, _, _ = offset_gt
+    ray = torch.nn.functional.normalize(T[:, :3, 3], dim=1)
+    before = ((T0[:, :3, 3] - T[:, :3, 3]) * ray).sum(1).abs()
+    after = ((out[:, :3, 3] - T[:, :3, 3]) * ray).sum(1).abs()
+    assert len(T) >= 20 and float(before.median()) == pytest.approx(12.0, abs=1e-6)
+    assert float(after.median()) < 8.0, float(after.median())
+
+
+def test_one_round_lowers_the_pose_error_under_a_tenth_of_the_diameter(offset_gt):
+    """ADD/d on 1000 surface points: the share under 0.1 d rises, measured 16/27 -> 19/27 (these small,
+    weakly textured demo objects are where DIS is least precise; benchmarks/polish/ has the larger splits);
+    the bar is +2/27. The polished poses are rotations (the PnP solution, through Rodrigues)."""
+    from scflow.geometry import transform_points
+
+    T, T0, out, P, diam = offset_gt
+
+    def add(X):
+        return (transform_points(X, P) - transform_points(T, P)).norm(dim=-1).mean(-1) / diam
+
+    share0, share1 = float((add(T0) < 0.1).double().mean()), float((add(out) < 0.1).double().mean())
+    assert share1 >= share0 + 0.07, (share0, share1)
+    R = out[:, :3, :3]
+    eye = torch.eye(3, dtype=torch.float64).expand_as(R)
+    assert torch.allclose(R @ R.transpose(1, 2), eye, atol=1e-9) and bool((torch.det(R) > 0).all())
+
+
+def test_modes_and_the_checkpoint_recommendation():
+    """'none' and 'dis' only; the default comes from meta.extra["inference"]["polish"], else 'none'."""
+
+    class Meta:
+        def __init__(self, extra):
+            self.extra = extra
+
+    assert MODES == ("none", "dis") and check_mode("dis") == "dis"
+    with pytest.raises(InputError, match="unknown polish 'pnp'"):
+        check_mode("pnp")
+    assert default_mode(Meta({"inference": {"cycles": 2, "polish": "dis"}})) == "dis"
+    assert default_mode(Meta({"inference": {"cycles": 2}})) == "none"
+    assert default_mode(Meta({"inference": {"polish": "bogus"}})) == "none"
+    assert default_mode(None) == "none"
