@@ -88,19 +88,22 @@ def fixed_point(args) -> dict:
     t_gt = np.stack([np.asarray(r.t, np.float64).reshape(3) for r in rows])
     ray = t_gt / np.linalg.norm(t_gt, axis=1, keepdims=True)
     out: dict = {"instances": len(rows), "per_object": {}, "all": {}}
+
+    def stats(e: np.ndarray) -> dict:
+        a = np.abs(e)
+        return {
+            "mean_mm": float(e.mean()),
+            "median_abs_mm": float(np.median(a)),
+            "p90_abs_mm": float(np.percentile(a, 90)),
+            "std_mm": float(e.std()),
+        }
+
     for name, t in stages.items():
         e = ((t - t_gt) * ray).sum(1)
-        out["all"][name] = {
-            "mean_mm": float(e.mean()),
-            "std_mm": float(e.std()),
-            "median_abs_mm": float(np.median(abs(e))),
-        }
+        out["all"][name] = stats(e)
         for o in sorted(set(ids)):
             m = np.array(ids) == o
-            out["per_object"].setdefault(str(o), {"n": int(m.sum())})[name] = {
-                "mean_mm": float(e[m].mean()),
-                "std_mm": float(e[m].std()),
-            }
+            out["per_object"].setdefault(str(o), {"n": int(m.sum())})[name] = stats(e[m])
     return out
 
 
@@ -157,6 +160,10 @@ def cycles(args) -> dict:
     return res
 
 
+def _cell(v: dict) -> str:
+    return f"{v['mean_mm']:+.1f} / {v['median_abs_mm']:.1f} / {v['p90_abs_mm']:.1f}"
+
+
 def report(doc: dict) -> str:
     from scflow.polish import POLISH_PARAMS
 
@@ -167,17 +174,16 @@ def report(doc: dict) -> str:
         lines += [
             f"## Started at the GT pose: {name} ({r['instances']} instances; {r['hardware']['cpu']}, CPU)",
             "",
-            "Error along the camera ray (mm, + = too far): mean (bias) ± std (precision) per object.",
+            "Error along the camera ray (mm, + = too far), per object: mean (bias) / median |error| / 90th "
+            "percentile of |error|.",
             "",
             "| object | n | " + " | ".join(r["all"]) + " |",
             "|---|---|" + "---|" * len(r["all"]),
         ]
         for o, v in r["per_object"].items():
-            cells = " | ".join(f"{v[s]['mean_mm']:+.1f} ± {v[s]['std_mm']:.1f}" for s in r["all"])
+            cells = " | ".join(_cell(v[s]) for s in r["all"])
             lines.append(f"| {o} | {v['n']} | {cells} |")
-        cells = " | ".join(
-            f"{a['mean_mm']:+.1f} ± {a['std_mm']:.1f} (median abs {a['median_abs_mm']:.1f})" for a in r["all"].values()
-        )
+        cells = " | ".join(_cell(a) for a in r["all"].values())
         lines += [f"| all | {r['instances']} | {cells} |", ""]
     if "choose" in doc:
         c = doc["choose"]

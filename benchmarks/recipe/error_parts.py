@@ -80,7 +80,9 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
-    for which in ("init", "refined"):
+    for which in ("init", "network", "refined"):  # network.csv: the poses before the polish, where it ran
+        if which == "network" and not (Path(args.work) / "network.csv").is_file():
+            continue
         doc[f"{args.name} {which}"] = {"work": args.work, **parts(args.data, Path(args.work) / f"{which}.csv")}
     write_json_atomic(out.with_suffix(".json"), doc)
     lines = [

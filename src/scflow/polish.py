@@ -3,14 +3,15 @@
 pipeline: ... -> recurrent update with pose-induced lookup -> pose -> **polish** -> results CSV
 
 Why a classical round after the network (measured in `benchmarks/polish/`, shipped demo refiner):
-- started at the GT pose, the network moves objects 7-13 mm (std) along the camera ray: its depth has a
-  precision floor set by its coarse (1/8 resolution) flow;
-- on images another renderer made over photographs it is also biased, 2-11 mm too close;
-- OpenCV's DIS flow between the render at the network's pose and the image is sub-pixel wherever the object
-  has texture and shares neither error, but from a detector's pose it often starts outside its basin (the
-  baseline alone, three rounds, stays below the network). The network brings the pose into that basin; one
-  round of `scflow.baseline` from there polishes it. More rounds drift: three were worse than one on both
-  held-out splits.
+- started at the GT pose, the network moves objects by a median 5.8 mm along the camera ray (90th percentile
+  19 mm) on scflow's own images: its depth is as precise as its coarse (1/8 resolution) flow;
+- on images another renderer made over photographs it is also biased towards the camera (-5 mm on average,
+  -11 mm for the textured ball);
+- OpenCV's DIS flow between the render at the network's pose and the image is computed at full crop resolution
+  from the object's texture: on textured objects it brings those to a median 1.2-1.7 mm. From a detector's
+  pose it often starts outside its basin (the baseline alone, three rounds, stays below the network); the
+  network brings the pose into that basin and one round polishes it. On weakly textured objects it keeps a
+  heavy tail, and more rounds drift (two were no better than one on the validation split).
 
 The round is `scflow.baseline.DisPnP` with `POLISH_PARAMS` on the Refiner's own renderer and crop points.
 An instance whose PnP fails (too few matches or inliers, or a pose off the image) keeps the network's pose.
