@@ -46,6 +46,8 @@ RUNS = {
     "M192w4": ("state_crop192_w4/val.csv", "M192w3", 3000, "M192w4: 4th anneal from the session-8 ship", 192),
     "M192e2": ("state_crop192_wideenc2/val.csv", "M192e", 3000, "M192e2: M192e's 2nd anneal", 192),
     "M192c": ("state_crop192_cropscale/val.csv", "M192w2", 1250, "M192c: M192w3 with crop scale U(1.05, 1.15)", 192),
+    "M192p": ("state_crop192_coarse/val.csv", "M192w3", 3000, "M192p: M192w4 with 1/4 detector noise", 192),
+    "M192e3": ("state_crop192_wideenc3/val.csv", "M192e2", 3000, "M192e3: M192e's 3rd anneal", 192),
 }
 
 
