@@ -66,6 +66,14 @@ class CheckpointMeta:
         }
 
 
+def inference_record(meta) -> dict:
+    """meta.extra["inference"]: what a checkpoint recommends at refinement time (e.g. {"cycles": 2,
+    "polish": "dis"}, written at export from measured held-out accuracy), {} when absent or malformed."""
+    extra = getattr(meta, "extra", None) or {}
+    inf = extra.get("inference") if isinstance(extra, dict) else None
+    return inf if isinstance(inf, dict) else {}
+
+
 def checkpoint_stem(path: str | os.PathLike) -> Path:
     """`RUN/last`, `RUN/last.json` or `RUN/last.safetensors` -> `RUN/last`."""
     p = Path(path)

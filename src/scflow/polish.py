@@ -21,25 +21,21 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
+from scflow.baseline import DisPnP, Params
+from scflow.checkpoint import inference_record
 from scflow.errors import InputError
 
 MODES = ("none", "dis")
 
-
-def _polish_params():
-    from scflow.baseline import Params
-
-    # One round; a stricter forward-backward check than the baseline's 2 px. Chosen on the own data's val
-    # split, never a test split (benchmarks/polish/results.md): 0.658 -> 0.702 ADD(-S)-0.1d at the same cost,
-    # where larger crops (320-448 px) gave 0.667-0.690 at 1.5-3x the cost and two rounds 0.651.
-    return Params(iters=1, fb_px=1.0)
-
-
-POLISH_PARAMS = _polish_params()
+# One round; a stricter forward-backward check than the baseline's 2 px. Chosen on the own data's val split,
+# never a test split (benchmarks/polish/results.md): 0.658 -> 0.702 ADD(-S)-0.1d at the same cost, where larger
+# crops (320-448 px) gave 0.667-0.690 at 1.5-3x the cost and two rounds 0.651.
+POLISH_PARAMS = Params(iters=1, fb_px=1.0)
 
 
 def check_mode(mode: str) -> str:
@@ -52,9 +48,7 @@ def check_mode(mode: str) -> str:
 def default_mode(meta) -> str:
     """The polish a checkpoint recommends (meta.extra["inference"]["polish"], written at export from
     measured held-out accuracy), else 'none'."""
-    extra = getattr(meta, "extra", None) or {}
-    inf = extra.get("inference") if isinstance(extra, dict) else None
-    mode = inf.get("polish", "none") if isinstance(inf, dict) else "none"
+    mode = inference_record(meta).get("polish", "none")
     return mode if mode in MODES else "none"
 
 
@@ -66,8 +60,6 @@ class Polisher:
     POLISH_PARAMS; iters is forced to 1)."""
 
     def __init__(self, renderer, points, params=None):
-        from scflow.baseline import DisPnP
-
         self.dis_pnp = DisPnP(params=replace(params or POLISH_PARAMS, iters=1), renderer=renderer, points=points)
 
     def __call__(
@@ -75,8 +67,6 @@ class Polisher:
     ) -> Tensor:
         """images: I (3,H,W) float tensors in [0,1]; K (I,3,3); obj_ids N; poses (N,4,4) float64 CPU;
         image_index (N,) long; live: the instances to polish -> (N,4,4) float64, the others unchanged."""
-        import cv2
-
         out = poses.clone()
         threads = cv2.getNumThreads()
         cv2.setNumThreads(1)  # DIS per crop is small; OpenCV's pool only competes with torch's threads

@@ -168,9 +168,9 @@ def _sync(device: torch.device) -> None:
 def default_cycles(meta) -> int:
     """The refinement cycles a checkpoint recommends (meta.extra["inference"]["cycles"], written at export
     from measured held-out accuracy), else 1."""
-    extra = getattr(meta, "extra", None) or {}
-    inf = extra.get("inference") if isinstance(extra, dict) else None
-    c = inf.get("cycles", 1) if isinstance(inf, dict) else 1
+    from scflow.checkpoint import inference_record
+
+    c = inference_record(meta).get("cycles", 1)
     return int(c) if isinstance(c, int) and c >= 1 else 1
 
 
