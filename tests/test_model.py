@@ -98,6 +98,9 @@ def _loss(net, inp, T_gt):
 
 def test_gradients_reach_every_parameter():
     cfg = _tiny()
+    # Seeded: the init draws from the global RNG, whose state otherwise depends on which tests ran before on
+    # this xdist worker; some draws leave the pose head's mask encoder with no gradient at this one input.
+    torch.manual_seed(0)
     net = SCFlow(cfg).train()
     inp = _inputs(cfg)
     T_gt = inp[4].clone()
