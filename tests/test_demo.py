@@ -197,7 +197,7 @@ def test_demo_pipeline_writes_everything(tmp_path):
     lines = pol["table"].splitlines()
     assert lines[1].startswith("initial") and lines[2].startswith("network") and lines[3].startswith("refined")
     comp = format_comparison([pol]).splitlines()
-    assert comp[3].startswith("scflow network (") and comp[4].startswith("+ DIS polish (1 round)")
+    assert comp[3].startswith("scflow network (") and comp[4].startswith("+ DIS polish (2 rounds)")
 
 
 def test_demo_init_noise_option(tmp_path, monkeypatch, capsys):

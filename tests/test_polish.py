@@ -1,4 +1,5 @@
-"""The polish stage (scflow/polish.py): one learning-free DIS + RANSAC-PnP round after the network."""
+"""The polish stage (scflow/polish.py): learning-free DIS + RANSAC-PnP rounds after the network, under the light
+fitted to the image (scflow/shading.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from scflow.polish import MODES, Polisher, check_mode, default_mode
 def offset_gt():
     """The first 6 images of the shipped demo split (our renderer, procedural backgrounds): every GT pose
     pushed 12 mm along its viewing ray and turned 1.5 deg about a random axis (a refined pose's typical
-    error), and one polish round from there -> (gt, start, polished, model points (N,P,3), diameters)."""
+    error), and the shipped polish (POLISH_PARAMS: two rounds, fitted light) from there -> (gt, start,
+    polished, model points (N,P,3), diameters)."""
     from scflow.assets import demo_dataset_dir
     from scflow.bop.dataset import BopDataset
     from scflow.bop.models import load_models
@@ -48,22 +50,24 @@ def offset_gt():
     return T, T0, out, torch.stack([pts[o].double() for o in ids]), diam
 
 
-def test_one_round_takes_most_of_a_depth_error_back(offset_gt):
-    """Median error along the ray 12 mm -> measured 5.8 mm (27 instances; 6.1 with the baseline's 2 px
-    forward-backward check); the bar is 8 mm, and no polish leaves 12. The flow is OpenCV's DIS between the
-    render at the start pose and the image, the PnP OpenCV's: this is the shipped stage, not a stand-in."""
+def test_the_polish_takes_most_of_a_depth_error_back(offset_gt):
+    """Median error along the ray 12 mm -> measured 4.7 mm (27 instances; one round under the fixed light:
+    5.8, with the baseline's 2 px forward-backward check 6.1); the bar is 6 mm, and no polish leaves 12. The
+    flow is OpenCV's DIS between the render at the start pose and the image, the PnP OpenCV's: this is the
+    shipped stage, not a stand-in."""
     T, T0, out, _, _ = offset_gt
     ray = torch.nn.functional.normalize(T[:, :3, 3], dim=1)
     before = ((T0[:, :3, 3] - T[:, :3, 3]) * ray).sum(1).abs()
     after = ((out[:, :3, 3] - T[:, :3, 3]) * ray).sum(1).abs()
     assert len(T) >= 20 and float(before.median()) == pytest.approx(12.0, abs=1e-6)
-    assert float(after.median()) < 8.0, float(after.median())
+    assert float(after.median()) < 6.0, float(after.median())
 
 
-def test_one_round_lowers_the_pose_error_under_a_tenth_of_the_diameter(offset_gt):
-    """ADD/d on 1000 surface points: the share under 0.1 d rises, measured 16/27 -> 19/27 (these small,
-    weakly textured demo objects are where DIS is least precise; benchmarks/polish/ has the larger splits);
-    the bar is +2/27. The polished poses are rotations (the PnP solution, through Rodrigues)."""
+def test_the_polish_lowers_the_pose_error_under_a_tenth_of_the_diameter(offset_gt):
+    """ADD/d on 1000 surface points: the share under 0.1 d rises, measured 16/27 -> 21/27 (one round under
+    the fixed light: 19/27; these small, weakly textured demo objects are where DIS is least precise;
+    benchmarks/polish/ has the larger splits); the bar is +3/27. The polished poses are rotations (the PnP
+    solution, through Rodrigues)."""
     from scflow.geometry import transform_points
 
     T, T0, out, P, diam = offset_gt
@@ -72,7 +76,7 @@ def test_one_round_lowers_the_pose_error_under_a_tenth_of_the_diameter(offset_gt
         return (transform_points(X, P) - transform_points(T, P)).norm(dim=-1).mean(-1) / diam
 
     share0, share1 = float((add(T0) < 0.1).double().mean()), float((add(out) < 0.1).double().mean())
-    assert share1 >= share0 + 0.07, (share0, share1)
+    assert share1 >= share0 + 0.11, (share0, share1)
     R = out[:, :3, :3]
     eye = torch.eye(3, dtype=torch.float64).expand_as(R)
     assert torch.allclose(R @ R.transpose(1, 2), eye, atol=1e-9) and bool((torch.det(R) > 0).all())

@@ -178,7 +178,7 @@ def rendered_boxes(poses, obj_ids, seed=0):
 
 def test_polish_runs_after_the_network_on_the_usable_instances(ckpt):
     """polish="dis": the network's iterations are those of the unpolished Refiner, the final poses then move
-    (one DIS + PnP round on an image of the boxes), a passed-through instance stays as given, and the polish
+    (the DIS + PnP polish on an image of the boxes), a passed-through instance stays as given, and the polish
     has its own timing inside the instances' times."""
     gt = GOOD[:2]
     img = rendered_boxes(gt, [1, 2])

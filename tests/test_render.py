@@ -196,6 +196,25 @@ def test_xyz_is_backprojected_depth(renderers, be):
 
 
 @pytest.mark.parametrize("be", BACKENDS)
+def test_normals_target_is_the_sphere_radial_direction(renderers, be):
+    """normals=True: unit camera-frame normals on the silhouette, 0 off it; on the sphere within 0.05 of the
+    radial direction (interpolated vertex normals of 320 faces), facing the camera (n_z < 0) on most of it;
+    the other outputs are those of the same render without the target, xyz included."""
+    T = torch.stack([POSES[1], POSES[0]])
+    o = renderers[be].render([1, 2], T, K0.expand(2, 3, 3), SIZE, normals=True)
+    ref = renderers[be].render([1, 2], T, K0.expand(2, 3, 3), SIZE)
+    assert o.normals.shape == (2, *SIZE, 3) and o.normals.dtype == torch.float32
+    assert torch.equal(o.rgb, ref.rgb) and torch.equal(o.depth, ref.depth) and torch.equal(o.xyz, ref.xyz)
+    m = o.mask[0]
+    radial = torch.nn.functional.normalize(o.xyz[0][m] @ T[0, :3, :3].T, dim=1)
+    n = o.normals[0][m]
+    assert torch.allclose(n.norm(dim=1), torch.ones(len(n)), atol=1e-5)
+    assert float((n - radial).norm(dim=1).max()) < 0.05
+    assert float((n[:, 2] < 0).double().mean()) > 0.95
+    assert float(o.normals[~o.mask].abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("be", BACKENDS)
 def test_lambert_shading_grey_sphere(renderers, be):
     T = POSES[1]
     light = Light(direction=(0.3, -0.4, -1.0), ambient=0.3, diffuse=0.5)

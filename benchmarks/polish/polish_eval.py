@@ -7,7 +7,8 @@ Two measurements, both with the shipped demo refiner (network weights as shipped
   and after the polish, per object.
 - `choose`: the polish's settings, chosen on the `val` split of the own data (never on a test split): the
   network refines the detector-protocol initial poses (seed 123) once, then each candidate `Params` polishes
-  those poses; ADD(-S)-0.1d, AR, ADD(-S)-0.05d and CPU ms per object of each.
+  those poses; ADD(-S)-0.1d, AR, ADD(-S)-0.05d and CPU ms per object of each (--only NAME;NAME runs a subset
+  and merges it into the recorded table).
 - `cycles`: on the same `val` split, both protocols, 1-3 network cycles each without and with the polish
   (the shipped settings): how many cycles the polished refiner should run.
 
@@ -47,6 +48,12 @@ CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless na
     "forward-backward 1 px, crop 320": {"fb_px": 1.0, "crop_size": 320},
     "baseline settings, RANSAC seed 1": {"seed": 1},
     "forward-backward 1 px, RANSAC seed 1": {"fb_px": 1.0, "seed": 1},
+    # session 10: the render under the light fitted to the image (scflow.shading), 1 px check
+    "fitted light, 1 round": {"fb_px": 1.0, "fit_light": True},
+    "fitted light, 2 rounds": {"fb_px": 1.0, "fit_light": True, "iters": 2},
+    "fitted light, 3 rounds": {"fb_px": 1.0, "fit_light": True, "iters": 3},
+    "fitted light, 2 rounds, render blur 0.7 px": {"fb_px": 1.0, "fit_light": True, "iters": 2, "render_blur_px": 0.7},
+    "fitted light, 2 rounds, render blur 1.3 px": {"fb_px": 1.0, "fit_light": True, "iters": 2, "render_blur_px": 1.3},
 }
 
 
@@ -247,7 +254,10 @@ def main(argv=None) -> int:
     res.update(wall_s=time.time() - t0, hardware=describe(), data=args.data, checkpoint=args.checkpoint)
     out = Path(args.out)
     doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
-    doc[args.what if args.what != "fixed_point" else (args.name or Path(args.data).name)] = res
+    key = args.what if args.what != "fixed_point" else (args.name or Path(args.data).name)
+    if args.what == "choose" and args.only and "choose" in doc:  # a subset: merge into the earlier candidates
+        res["candidates"] = {**doc["choose"]["candidates"], **res["candidates"]}
+    doc[key] = res
     write_json_atomic(out.with_suffix(".json"), doc)
     write_text_atomic(out.with_suffix(".md"), report(doc))
     print(report(doc))

@@ -40,7 +40,9 @@ class Params:
     at least min_points correspondences and inliers. Flow input (see flow_pair): background "real" pastes
     the render over the real crop ("black" leaves it on black), render_blur_px (image px) blurs the render
     like a camera, lcn_sigma / lcn_floor the local contrast normalisation (0 = off), fb_px the
-    forward-backward check (0 = off). seed: correspondence subsampling."""
+    forward-backward check (0 = off). fit_light: render the object under the light fitted to the image
+    (`scflow.shading`; the polish's setting, off for the baseline).
+    seed: correspondence subsampling."""
 
     iters: int = 3
     crop_size: int = 256
@@ -54,6 +56,7 @@ class Params:
     lcn_sigma: float = 8.0
     lcn_floor: float = 12.0
     fb_px: float = 2.0
+    fit_light: bool = False
     seed: int = 0
 
 
@@ -172,7 +175,7 @@ class DisPnP:
 
     Either models_dir (meshes loaded and added to a new `backend` renderer on first use), or renderer and
     points together: a renderer that already holds the meshes and a function obj_id -> (P,3) crop points
-    (how `scflow.polish` runs one round on the Refiner's renderer without loading anything twice)."""
+    (how `scflow.polish` runs its rounds on the Refiner's renderer without loading anything twice)."""
 
     def __init__(
         self,
@@ -237,11 +240,12 @@ class DisPnP:
             Tl = torch.from_numpy(T[live])
             ct = crop_transform(pts[sel], Tl, Kt[sel], S, scale=p.crop_scale)
             real = crop_images(img.double(), ct.M, S, pad=0.5).float()  # (n,3,S,S), grey outside the image
-            ren = self.renderer.render([obj_ids[i] for i in live], Tl.float(), ct.K_crop.float(), (S, S), xyz=False)
-            X = depth_to_object_points(ren.depth.cpu().double(), ct.K_crop, Tl).numpy()
-            rgb, mask = ren.rgb.cpu().numpy(), ren.mask.cpu().numpy()
+            rgb, mask, depth, normals = self._render([obj_ids[i] for i in live], Tl, ct.K_crop)
+            X = depth_to_object_points(depth, ct.K_crop, Tl).numpy()
             real_np = real.permute(0, 2, 3, 1).numpy()
             Ms = ct.M.numpy()
+            if p.fit_light:
+                rgb = self._fit_light(rgb, normals, mask, real_np, Ms)
             before = T[live].copy()
             for j, i in enumerate(live):
                 a, b = flow_pair(rgb[j], mask[j], real_np[j], p, float(Ms[j][0, 0]))
@@ -263,6 +267,34 @@ class DisPnP:
                     updates[i] -= 1
             live = [i for i, r in zip(live, again) if r is None]
         return T, reasons, updates
+
+    def _render(self, obj_ids: list[int], T: torch.Tensor, K_crop: torch.Tensor):
+        """-> rgb (n,S,S,3) float32 (with fit_light: the albedo), mask (n,S,S) bool, depth (n,S,S) float64
+        CPU tensor, normals (n,S,S,3) float32 or None (with fit_light only)."""
+        from scflow.shading import ALBEDO_LIGHT
+
+        S, fit = self.params.crop_size, self.params.fit_light
+        light = ALBEDO_LIGHT if fit else None
+        ren = self.renderer.render(obj_ids, T.float(), K_crop.float(), (S, S), light=light, xyz=False, normals=fit)
+        normals = ren.normals.cpu().numpy() if fit else None
+        return ren.rgb.cpu().numpy(), ren.mask.cpu().numpy(), ren.depth.cpu().double(), normals
+
+    def _fit_light(self, albedo, normals, mask: np.ndarray, real: np.ndarray, Ms: np.ndarray) -> np.ndarray:
+        """(n,S,S,3) albedo renders and their normals -> (n,S,S,3) renders under each crop's fitted light;
+        where the fit has too few pixels, under the renderer's default light (what fit_light=False renders)."""
+        from scflow.render.base import Light
+        from scflow.shading import fitted_render, shade
+
+        out = []
+        for j in range(len(albedo)):
+            # compare after ~half an image pixel of blur: the image's noise averages out, its edges stay
+            f = fitted_render(albedo[j], normals[j], mask[j], real[j], blur_px=0.5 * float(Ms[j][0, 0]))
+            if f is None:
+                dflt = Light()
+                gains = np.array([[dflt.ambient, dflt.diffuse]] * 3, np.float32)
+                f = shade(albedo[j], normals[j], np.asarray(dflt.direction), gains) * mask[j][..., None]
+            out.append(f)
+        return np.stack(out)
 
 
 def refine_estimates(

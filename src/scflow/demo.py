@@ -242,7 +242,7 @@ def format_comparison(results: list[dict]) -> str:
     rows = [("initial", [cell(r["initial"]) for r in results])]
     if any("network" in r for r in results):
         rows.append((f"scflow network ({cyc})", [cell(r.get("network")) for r in results]))
-        rows.append(("+ DIS polish (1 round)", [cell(r["refined"], r["ms_per_object"]) for r in results]))
+        rows.append(("+ DIS polish (2 rounds)", [cell(r["refined"], r["ms_per_object"]) for r in results]))
     else:
         rows.append((f"scflow ({cyc})", [cell(r["refined"], r["ms_per_object"]) for r in results]))
     if any("baseline" in r for r in results):

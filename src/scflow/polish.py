@@ -1,8 +1,8 @@
-"""Polish: one learning-free DIS-flow + RANSAC-PnP round from the network's pose (the optional last stage).
+"""Polish: learning-free DIS-flow + RANSAC-PnP rounds from the network's pose (the optional last stage).
 
 pipeline: ... -> recurrent update with pose-induced lookup -> pose -> **polish** -> results CSV
 
-Why a classical round after the network (measured in `benchmarks/polish/`, shipped demo refiner):
+Why a classical stage after the network (measured in `benchmarks/polish/`, shipped demo refiner):
 - started at the GT pose, the network moves objects by a median 5.8 mm along the camera ray (90th percentile
   19 mm) on scflow's own images: its depth is as precise as its coarse (1/8 resolution) flow;
 - on images another renderer made over photographs it is also biased towards the camera (-5 mm on average,
@@ -10,16 +10,16 @@ Why a classical round after the network (measured in `benchmarks/polish/`, shipp
 - OpenCV's DIS flow between the render at the network's pose and the image is computed at full crop resolution
   from the object's texture: on textured objects it brings those to a median 1.2-1.7 mm. From a detector's
   pose it often starts outside its basin (the baseline alone, three rounds, stays below the network); the
-  network brings the pose into that basin and one round polishes it. On weakly textured objects it keeps a
-  heavy tail, and more rounds drift (two were no better than one on the validation split).
+  network brings the pose into that basin and the polish refines it.
+- On weakly textured objects the pattern DIS follows is mostly shading, and a render under a fixed light has
+  it in the wrong place: each round renders the object under the light fitted to the image instead
+  (`scflow.shading`), and with it a second round converges where it drifted before.
 
-The round is `scflow.baseline.DisPnP` with `POLISH_PARAMS` on the Refiner's own renderer and crop points.
-An instance whose PnP fails (too few matches or inliers, or a pose off the image) keeps the network's pose.
+The rounds are `scflow.baseline.DisPnP` with `POLISH_PARAMS` on the Refiner's own renderer and crop points.
+An instance whose PnP fails (too few matches or inliers, or a pose off the image) keeps its pose.
 """
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -32,10 +32,12 @@ from scflow.errors import InputError
 
 MODES = ("none", "dis")
 
-# One round; a stricter forward-backward check than the baseline's 2 px. Chosen on the own data's val split,
-# never a test split (benchmarks/polish/results.md): 0.658 -> 0.702 ADD(-S)-0.1d at the same cost, where larger
-# crops (320-448 px) gave 0.667-0.690 at 1.5-3x the cost and two rounds 0.651.
-POLISH_PARAMS = Params(iters=1, fb_px=1.0)
+# Two rounds under the light fitted to the image (scflow.shading), with a stricter forward-backward check than
+# the baseline's 2 px. Chosen on the own data's val split, never a test split (benchmarks/polish/results.md):
+# the 1 px check took one round from 0.658 to 0.702 ADD(-S)-0.1d at the same cost (larger crops, 320-448 px,
+# gave 0.667-0.690 at 1.5-3x the cost); under the fixed light a second round drifted (0.651), under the fitted
+# one it converges: one round 0.720, two 0.744, three 0.746 (scratch runs of the same rounds).
+POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True)
 
 
 def check_mode(mode: str) -> str:
@@ -53,14 +55,14 @@ def default_mode(meta) -> str:
 
 
 class Polisher:
-    """One DIS + RANSAC-PnP round per instance, image by image, on a renderer that holds the meshes.
+    """DIS + RANSAC-PnP rounds per instance, image by image, on a renderer that holds the meshes.
 
     renderer: a `scflow.render` renderer with every object added; points: obj_id -> (P,3) crop points (the
     Refiner's, so that the crop is the one the network saw); params: `scflow.baseline.Params` (default
-    POLISH_PARAMS; iters is forced to 1)."""
+    POLISH_PARAMS)."""
 
     def __init__(self, renderer, points, params=None):
-        self.dis_pnp = DisPnP(params=replace(params or POLISH_PARAMS, iters=1), renderer=renderer, points=points)
+        self.dis_pnp = DisPnP(params=params or POLISH_PARAMS, renderer=renderer, points=points)
 
     def __call__(
         self, images: list[Tensor], K: Tensor, obj_ids: list[int], poses: Tensor, image_index: Tensor, live: list[int]

@@ -188,7 +188,8 @@ class Refiner:
     on the cpu preset on a 2-core CPU, benchmarks/results/speed_compile.md; the first call of each new
     batch shape pays a compile of seconds). Needs a C++ toolchain on CPU (Triton on CUDA): if
     compiling fails the Refiner warns once and stays eager.
-    polish: "none" | "dis" (one learning-free DIS + RANSAC-PnP round from the network's pose, scflow.polish);
+    polish: "none" | "dis" (learning-free DIS + RANSAC-PnP rounds from the network's pose under the light
+    fitted to the image, scflow.polish);
     default: the checkpoint's recommendation (`polish.default_mode`), else "none".
     """
 
@@ -518,7 +519,7 @@ class Refiner:
         return per_iter[-1], per_iter, conf
 
     def _polish(self, imgs, Ki, obj_ids, poses, idx, live) -> Tensor:
-        """One DIS + PnP round (scflow.polish) on the CPU copies of the images -> (N,4,4) float64."""
+        """The DIS + PnP polish (scflow.polish) on the CPU copies of the images -> (N,4,4) float64."""
         if self._polisher is None:
             from scflow.polish import Polisher
 

@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--polish",
         default=None,
         choices=("none", "dis"),
-        help="after the network: dis = one DIS flow + RANSAC-PnP round from its pose, none = the network's pose "
+        help="after the network: dis = two DIS flow + RANSAC-PnP rounds from its pose under the light fitted to "
+        "the image, none = the network's pose "
         "(default: the checkpoint's recommendation; demo: dis, and the table shows the network's row too)",
     )
     p.add_argument("--no-figures", action="store_true", help="skip the pictures")

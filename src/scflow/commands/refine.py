@@ -83,7 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--polish",
         default=None,
         choices=("none", "dis"),
-        help="after the network: dis = one learning-free DIS flow + RANSAC-PnP round from its pose (CPU, OpenCV), "
+        help="after the network: dis = two learning-free DIS flow + RANSAC-PnP rounds from its pose under the "
+        "light fitted to the image (CPU, OpenCV), "
         "none = the network's pose (default: the checkpoint's recommendation; demo: dis)",
     )
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default auto)")

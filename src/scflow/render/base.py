@@ -23,12 +23,15 @@ MIN_NEAR_MM = 1.0
 @dataclass
 class RenderOutput:
     """rgb (B,H,W,3) float32 [0,1]; depth (B,H,W) float32 mm; mask (B,H,W) bool; xyz (B,H,W,3) float32 mm,
-    or None when render(..., xyz=False) was asked (the pipeline back-projects depth instead)."""
+    or None when render(..., xyz=False) was asked (the pipeline back-projects depth instead); normals
+    (B,H,W,3) float32 unit camera-frame normals (the interpolated vertex normals the shading uses, 0 off the
+    silhouette) when render(..., normals=True) was asked, else None."""
 
     rgb: torch.Tensor
     depth: torch.Tensor
     mask: torch.Tensor
     xyz: torch.Tensor | None
+    normals: torch.Tensor | None = None
 
 
 @dataclass
@@ -56,6 +59,7 @@ class Renderer(Protocol):
         size: tuple[int, int],
         light: Light | list[Light] | None = None,
         xyz: bool = True,
+        normals: bool = False,
     ) -> RenderOutput: ...
 
 

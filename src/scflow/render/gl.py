@@ -1,7 +1,8 @@
 """moderngl + headless EGL renderer (Mesa llvmpipe on CPU machines).
 
 One render() call draws its B items into B viewports stacked in one tall float32 framebuffer with one
-render target (rgb + linear camera z) or two (plus model xyz, when asked) and reads each target back once.
+render target (rgb + linear camera z), plus model xyz and / or the shading normals when asked (the polish's
+light fit, scflow.shading), and reads each target back once.
 The pipeline never asks for xyz (it back-projects depth); one target is 1.1-1.4x faster on llvmpipe
 (benchmarks/results/render_speed.md). The projection comes straight from K without a y flip, so GL
 window row r is image row r and window x = u + 0.5 (pixel centres at integer u, v); outward faces are
@@ -84,6 +85,9 @@ layout(location = 0) out vec4 out_rgbz;
 #ifdef WITH_XYZ
 layout(location = 1) out vec4 out_xyz;
 #endif
+#ifdef WITH_NORMALS
+layout(location = NORMALS_LOC) out vec4 out_normal;
+#endif
 void main() {
     // textures are uploaded top row first at t = 0, OBJ v = 0 is the bottom row
     vec3 c = use_tex == 1 ? texture(tex, vec2(v_uv.x, 1.0 - v_uv.y)).rgb : v_col;
@@ -103,6 +107,9 @@ void main() {
     out_rgbz = vec4(clamp(c * s, 0.0, 1.0), z);
 #ifdef WITH_XYZ
     out_xyz = vec4(v_corners * (w * z), 1.0);
+#endif
+#ifdef WITH_NORMALS
+    out_normal = vec4(n, 0.0);
 #endif
 }
 """
@@ -155,7 +162,7 @@ class GLRenderer:
         self.meshes: dict[int, MeshArrays] = {}
         self._ctx = None
         self._ctx_pid: int | None = None
-        self._progs: dict[bool, object] = {}
+        self._progs: dict[tuple[bool, bool], object] = {}
         self._dummy_tex = None
         self._gpu: dict[int, tuple] = {}
         self._fbos: OrderedDict = OrderedDict()
@@ -192,10 +199,13 @@ class GLRenderer:
         ctx = create_egl_context()
         self._ctx, self._ctx_pid = ctx, os.getpid()
         for with_xyz in (False, True):
-            head = "#version 330\n" + ("#define WITH_XYZ\n" if with_xyz else "")
-            prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=head + _FRAGMENT)
-            prog["tex"].value = 0
-            self._progs[with_xyz] = prog
+            for with_normals in (False, True):
+                head = "#version 330\n" + ("#define WITH_XYZ\n" if with_xyz else "")
+                if with_normals:
+                    head += f"#define WITH_NORMALS\n#define NORMALS_LOC {1 + int(with_xyz)}\n"
+                prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=head + _FRAGMENT)
+                prog["tex"].value = 0
+                self._progs[(with_xyz, with_normals)] = prog
         self._dummy_tex = ctx.texture((1, 1), 3, data=np.zeros(3, np.float32).tobytes(), dtype="f4")
         vp = ctx.info.get("GL_MAX_VIEWPORT_DIMS", (16384, 16384))
         self._max_dim = int(min(min(vp), ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)))
@@ -203,11 +213,11 @@ class GLRenderer:
         ctx.cull_face = "back"
         return ctx
 
-    def _mesh_gpu(self, obj_id: int, with_xyz: bool):
-        """-> (vbo, vao of the program with/without the xyz target, texture)."""
+    def _mesh_gpu(self, obj_id: int, targets: tuple[bool, bool]):
+        """-> (vbo, vao of the program with/without the (xyz, normals) targets, texture)."""
         if obj_id in self._gpu:
             vbo, vaos, tex = self._gpu[obj_id]
-            return vbo, vaos[with_xyz], tex
+            return vbo, vaos[targets], tex
         m, ctx = self.meshes[obj_id], self._ctx
         uv = m.uv if m.uv is not None else np.zeros((len(m.vertices), 2), np.float32)
         per_vertex = np.concatenate([m.vertices, m.normals, m.colors, uv], axis=1).astype(np.float32)
@@ -228,7 +238,7 @@ class GLRenderer:
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = True
         self._gpu[obj_id] = (vbo, vaos, tex)
-        return vbo, vaos[with_xyz], tex
+        return vbo, vaos[targets], tex
 
     def _framebuffer(self, H: int, W: int, tiles: int, targets: int):
         key = (H, W, tiles, targets)
@@ -262,11 +272,13 @@ class GLRenderer:
         size: tuple[int, int],
         light: Light | list[Light] | None = None,
         xyz: bool = True,
+        normals: bool = False,
     ) -> RenderOutput:
         """Render B items (obj_ids[b], poses[b] (4,4), K[b] (3,3)) at size (H, W) -> RenderOutput
-        (xyz=False: no model-coordinate target, RenderOutput.xyz is None)."""
+        (xyz=False: no model-coordinate target, RenderOutput.xyz is None; normals=True: one more target, the
+        shading normals)."""
         if self._fallback is not None:
-            return self._fallback.render(obj_ids, poses, K, size, light, xyz)
+            return self._fallback.render(obj_ids, poses, K, size, light, xyz, normals)
         bt = check_batch(obj_ids, poses, K, size, light, self.meshes)
         try:
             self._context()
@@ -279,37 +291,42 @@ class GLRenderer:
             self._fallback = TorchRenderer(device=self.device, cull=self.cull)
             for o, m in self.meshes.items():
                 self._fallback.add_mesh(o, m)
-            return self._fallback.render(obj_ids, poses, K, size, light, xyz)
+            return self._fallback.render(obj_ids, poses, K, size, light, xyz, normals)
         H, W = bt.size
         B = len(bt.obj_ids)
         per = self._tiles_per_chunk(H, W)
-        rgbz, xyzs = [], []
+        chunks = []
         # Several GL renderers may live in one process (refine, then evaluate VSD): make ours current,
         # or the draw calls land in whichever context was current last.
         with self._ctx:
             for s in range(0, B, per):
-                a, b = self._render_chunk(bt, range(s, min(B, s + per)), xyz)
-                rgbz.append(a)
-                xyzs.append(b)
-        a = (np.concatenate(rgbz) if len(rgbz) > 1 else rgbz[0]).reshape(B, H, W, 4)
+                chunks.append(self._render_chunk(bt, range(s, min(B, s + per)), (xyz, normals)))
+
+        def target(k: int) -> np.ndarray:
+            return (np.concatenate([c[k] for c in chunks]) if len(chunks) > 1 else chunks[0][k]).reshape(B, H, W, 4)
+
+        a = target(0)
         # split the targets in numpy: small single-threaded copies beat torch's thread pool here
         depth = np.ascontiguousarray(a[..., 3])
         out = [np.ascontiguousarray(a[..., :3]), depth, depth > 0]
-        if xyz:
-            x = (np.concatenate(xyzs) if len(xyzs) > 1 else xyzs[0]).reshape(B, H, W, 4)
-            out.append(np.ascontiguousarray(x[..., :3]))
+        for k in range(1, 1 + int(xyz) + int(normals)):
+            out.append(np.ascontiguousarray(target(k)[..., :3]))
         t = [torch.from_numpy(v).to(self.device) for v in out]
-        return RenderOutput(rgb=t[0], depth=t[1], mask=t[2], xyz=t[3] if xyz else None)
+        return RenderOutput(
+            rgb=t[0], depth=t[1], mask=t[2], xyz=t[3] if xyz else None, normals=t[-1] if normals else None
+        )
 
-    def _render_chunk(self, bt, items: range, with_xyz: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """Draw `items` into tiles 0..n-1 of one framebuffer; -> rgbz, xyz (or None) arrays (n*H, W, 4)."""
+    def _render_chunk(self, bt, items: range, targets: tuple[bool, bool]) -> list[np.ndarray]:
+        """Draw `items` into tiles 0..n-1 of one framebuffer; -> [rgbz, then xyz and / or normals where
+        `targets` (with_xyz, with_normals) asks] arrays (n*H, W, 4)."""
         import moderngl
 
-        ctx, prog = self._ctx, self._progs[with_xyz]
+        ctx, prog = self._ctx, self._progs[targets]
         H, W = bt.size
         n = len(items)
         tiles = 1 << (n - 1).bit_length()  # power-of-two sizes keep the framebuffer cache small
-        fbo = self._framebuffer(H, W, tiles, 2 if with_xyz else 1)[0]
+        count = 1 + sum(targets)
+        fbo = self._framebuffer(H, W, tiles, count)[0]
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         P = bt.poses.numpy()
@@ -317,7 +334,7 @@ class GLRenderer:
         prog["size"].value = (float(W), float(H))
         for k, b in enumerate(items):
             obj = bt.obj_ids[b]
-            vbo, vao, tex = self._mesh_gpu(obj, with_xyz)
+            vbo, vao, tex = self._mesh_gpu(obj, targets)
             ctx.viewport = (0, k * H, W, H)
             prog["R"].write(np.ascontiguousarray(P[b, :3, :3].T).tobytes())  # GLSL mat3 is column-major
             prog["t"].write(np.ascontiguousarray(P[b, :3, 3]).tobytes())
@@ -336,12 +353,12 @@ class GLRenderer:
                 ctx.enable(moderngl.CULL_FACE)
                 ctx.front_face = "cw" if orient > 0 else "ccw"
             vao.render(moderngl.TRIANGLES)
-        out = [None, None]
-        for att in (0, 1) if with_xyz else (0,):
+        out = []
+        for att in range(count):
             buf = np.empty((n * H, W, 4), np.float32)
             fbo.read_into(buf, viewport=(0, 0, W, n * H), components=4, attachment=att, dtype="f4")
-            out[att] = buf
-        return out[0], out[1]
+            out.append(buf)
+        return out
 
     def release(self) -> None:
         """Free all GL resources (the context too); a later render() creates a new context."""

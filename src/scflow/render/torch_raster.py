@@ -55,9 +55,10 @@ class TorchRenderer:
         size: tuple[int, int],
         light: Light | list[Light] | None = None,
         xyz: bool = True,
+        normals: bool = False,
     ) -> RenderOutput:
         """Render B items (obj_ids[b], poses[b] (4,4), K[b] (3,3)) at size (H, W) -> RenderOutput
-        (xyz=False: no model-coordinate map, RenderOutput.xyz is None)."""
+        (xyz=False: no model-coordinate map, RenderOutput.xyz is None; normals=True: the shading normals)."""
         bt = check_batch(obj_ids, poses, K, size, light, self.meshes)
         H, W = bt.size
         B = len(bt.obj_ids)
@@ -68,7 +69,7 @@ class TorchRenderer:
         zbuf = torch.full((B * H * W,), _SENTINEL, dtype=torch.int64, device=dev)
         fp = _face_setup(packed, near, far, H, W)
         _rasterise(fp, zbuf, H, W, near, far, self.max_candidates)
-        return self._shade(bt, packed, fp, zbuf, P, xyz)
+        return self._shade(bt, packed, fp, zbuf, P, xyz, normals)
 
     def _pack(self, ids: list[int], P: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
         """Concatenate the B meshes: camera-frame vertices, projections and faces with global indices."""
@@ -95,7 +96,7 @@ class TorchRenderer:
             "orient": torch.cat(orient),
         }
 
-    def _shade(self, bt, packed, fp, zbuf, P, want_xyz: bool = True) -> RenderOutput:
+    def _shade(self, bt, packed, fp, zbuf, P, want_xyz: bool = True, want_normals: bool = False) -> RenderOutput:
         """Pass 2: interpolate model xyz, normals, colour / uv of the winning face at every covered pixel."""
         H, W = bt.size
         B = len(bt.obj_ids)
@@ -103,6 +104,7 @@ class TorchRenderer:
         rgb = torch.zeros(B * H * W, 3, device=dev)
         depth = torch.zeros(B * H * W, device=dev)
         xyz = torch.zeros(B * H * W, 3, device=dev) if want_xyz else None
+        nrm = torch.zeros(B * H * W, 3, device=dev) if want_normals else None
         pix = torch.nonzero(zbuf != _SENTINEL).squeeze(1)
         if len(pix):
             key = zbuf[pix]
@@ -127,8 +129,16 @@ class TorchRenderer:
             depth[pix] = z
             if want_xyz:
                 xyz[pix] = interp["v"]
+            if want_normals:
+                nrm[pix] = n
         depth = depth.view(B, H, W)
-        return RenderOutput(rgb.view(B, H, W, 3), depth, depth > 0, None if xyz is None else xyz.view(B, H, W, 3))
+        return RenderOutput(
+            rgb.view(B, H, W, 3),
+            depth,
+            depth > 0,
+            None if xyz is None else xyz.view(B, H, W, 3),
+            None if nrm is None else nrm.view(B, H, W, 3),
+        )
 
     def _vertex_attrs(self, ids: list[int]) -> dict[str, torch.Tensor]:
         return {k: torch.cat([self._t[o][k] for o in ids]) for k in ("v", "n", "c", "uv")}
