@@ -36,7 +36,7 @@ MODES = ("none", "dis")
 # the baseline's 2 px. Chosen on the own data's val split, never a test split (benchmarks/polish/results.md):
 # the 1 px check took one round from 0.658 to 0.702 ADD(-S)-0.1d at the same cost (larger crops, 320-448 px,
 # gave 0.667-0.690 at 1.5-3x the cost); under the fixed light a second round drifted (0.651), under the fitted
-# one it converges: one round 0.720, two 0.744, three 0.746 (scratch runs of the same rounds).
+# one it converges: one round 0.709, two 0.734, three 0.735 (ADD(-S)-0.05d 0.527 -> 0.614 at two).
 POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True)
 
 

@@ -4,9 +4,11 @@ pipeline: ... -> pose -> polish (render, DIS flow, PnP) <- **shading** fits the 
 
 Why: DIS matches intensities. On a weakly textured object most of the visible pattern is shading, and a
 render under scflow's fixed light (from the camera) has its shading elsewhere than the photograph, so the
-flow, and PnP's depth after it, follows the light. Measured on the own data's val split (276 instances,
-`benchmarks/polish/`): started AT the GT pose, one DIS + PnP round keeps 0.80 of the instances within 0.1 d
-with the fixed light and 0.86 with the fitted one (median depth error of object 3 5.1 -> 1.8 mm).
+flow, and PnP's depth after it, follows the light. Measured on the own data's val split (276 instances, session
+10's scratch runs, `benchmarks/polish/README.md`): started AT the GT pose, one DIS + PnP round keeps 0.80 of the
+instances within 0.1 d with the fixed light and 0.86 with the fitted one (median depth error of object 3 5.1 ->
+1.8 mm). It models scflow's own renderer's light: on pyrender's images (other lights, shadows, materials) it
+gains less, and loses on the weakly textured lego brick (`benchmarks/polish/results.md`).
 
 The model is the renderer's own Lambertian one, fitted per instance on the object's pixels:
     image_c ~ a_c * albedo_c + b_c * albedo_c * max(0, n . d)
