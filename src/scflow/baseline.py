@@ -30,6 +30,9 @@ import cv2
 import numpy as np
 import torch
 
+from scflow.render.base import Light
+from scflow.shading import ALBEDO_LIGHT, fitted_render, shade
+
 
 @dataclass
 class Params:
@@ -271,8 +274,6 @@ class DisPnP:
     def _render(self, obj_ids: list[int], T: torch.Tensor, K_crop: torch.Tensor):
         """-> rgb (n,S,S,3) float32 (with fit_light: the albedo), mask (n,S,S) bool, depth (n,S,S) float64
         CPU tensor, normals (n,S,S,3) float32 or None (with fit_light only)."""
-        from scflow.shading import ALBEDO_LIGHT
-
         S, fit = self.params.crop_size, self.params.fit_light
         light = ALBEDO_LIGHT if fit else None
         ren = self.renderer.render(obj_ids, T.float(), K_crop.float(), (S, S), light=light, xyz=False, normals=fit)
@@ -282,9 +283,6 @@ class DisPnP:
     def _fit_light(self, albedo, normals, mask: np.ndarray, real: np.ndarray, Ms: np.ndarray) -> np.ndarray:
         """(n,S,S,3) albedo renders and their normals -> (n,S,S,3) renders under each crop's fitted light;
         where the fit has too few pixels, under the renderer's default light (what fit_light=False renders)."""
-        from scflow.render.base import Light
-        from scflow.shading import fitted_render, shade
-
         out = []
         for j in range(len(albedo)):
             # compare after ~half an image pixel of blur: the image's noise averages out, its edges stay

@@ -198,14 +198,7 @@ class GLRenderer:
 
         ctx = create_egl_context()
         self._ctx, self._ctx_pid = ctx, os.getpid()
-        for with_xyz in (False, True):
-            for with_normals in (False, True):
-                head = "#version 330\n" + ("#define WITH_XYZ\n" if with_xyz else "")
-                if with_normals:
-                    head += f"#define WITH_NORMALS\n#define NORMALS_LOC {1 + int(with_xyz)}\n"
-                prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=head + _FRAGMENT)
-                prog["tex"].value = 0
-                self._progs[(with_xyz, with_normals)] = prog
+        self._progs.clear()  # programs belong to a context: a new one compiles its own
         self._dummy_tex = ctx.texture((1, 1), 3, data=np.zeros(3, np.float32).tobytes(), dtype="f4")
         vp = ctx.info.get("GL_MAX_VIEWPORT_DIMS", (16384, 16384))
         self._max_dim = int(min(min(vp), ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384)))
@@ -213,11 +206,33 @@ class GLRenderer:
         ctx.cull_face = "back"
         return ctx
 
+    def _program(self, targets: tuple[bool, bool]):
+        """The shader program with / without the (xyz, normals) targets, compiled on first use: most processes
+        only ever draw the plain one."""
+        if targets not in self._progs:
+            with_xyz, with_normals = targets
+            head = "#version 330\n" + ("#define WITH_XYZ\n" if with_xyz else "")
+            if with_normals:
+                head += f"#define WITH_NORMALS\n#define NORMALS_LOC {1 + int(with_xyz)}\n"
+            prog = self._ctx.program(vertex_shader=_VERTEX, fragment_shader=head + _FRAGMENT)
+            prog["tex"].value = 0
+            self._progs[targets] = prog
+        return self._progs[targets]
+
     def _mesh_gpu(self, obj_id: int, targets: tuple[bool, bool]):
         """-> (vbo, vao of the program with/without the (xyz, normals) targets, texture)."""
-        if obj_id in self._gpu:
-            vbo, vaos, tex = self._gpu[obj_id]
-            return vbo, vaos[targets], tex
+        if obj_id not in self._gpu:
+            self._upload(obj_id)
+        vbo, vaos, tex = self._gpu[obj_id]
+        if targets not in vaos:
+            vaos[targets] = self._ctx.vertex_array(
+                self._program(targets),
+                [(vbo, "3f 3f 3f 2f 9f", "in_pos", "in_norm", "in_col", "in_uv", "in_corners")],
+            )
+        return vbo, vaos[targets], tex
+
+    def _upload(self, obj_id: int) -> None:
+        """Vertex buffer and texture of a mesh, once per context; its vertex arrays come per program."""
         m, ctx = self.meshes[obj_id], self._ctx
         uv = m.uv if m.uv is not None else np.zeros((len(m.vertices), 2), np.float32)
         per_vertex = np.concatenate([m.vertices, m.normals, m.colors, uv], axis=1).astype(np.float32)
@@ -225,10 +240,6 @@ class GLRenderer:
         corners = np.repeat(m.vertices[m.faces].reshape(-1, 1, 9), 3, axis=1)
         data = np.concatenate([per_vertex[m.faces], corners], axis=2)
         vbo = ctx.buffer(np.ascontiguousarray(data, dtype=np.float32).tobytes())
-        vaos = {
-            k: ctx.vertex_array(p, [(vbo, "3f 3f 3f 2f 9f", "in_pos", "in_norm", "in_col", "in_uv", "in_corners")])
-            for k, p in self._progs.items()
-        }
         tex = self._dummy_tex
         if m.texture is not None:
             th, tw = m.texture.shape[:2]
@@ -237,8 +248,7 @@ class GLRenderer:
 
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = True
-        self._gpu[obj_id] = (vbo, vaos, tex)
-        return vbo, vaos[targets], tex
+        self._gpu[obj_id] = (vbo, {}, tex)
 
     def _framebuffer(self, H: int, W: int, tiles: int, targets: int):
         key = (H, W, tiles, targets)
@@ -321,7 +331,7 @@ class GLRenderer:
         `targets` (with_xyz, with_normals) asks] arrays (n*H, W, 4)."""
         import moderngl
 
-        ctx, prog = self._ctx, self._progs[targets]
+        ctx, prog = self._ctx, self._program(targets)
         H, W = bt.size
         n = len(items)
         tiles = 1 << (n - 1).bit_length()  # power-of-two sizes keep the framebuffer cache small
@@ -366,5 +376,6 @@ class GLRenderer:
             return
         self._gpu.clear()
         self._fbos.clear()
+        self._progs.clear()
         self._ctx.release()
         self._ctx = None
