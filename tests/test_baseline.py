@@ -93,3 +93,38 @@ def test_refine_command_rejects_a_directory_as_output(tmp_path, capsys):
 @pytest.mark.parametrize("variant", sorted(dp.VARIANTS))
 def test_variants_are_params_fields(variant):
     dp.Params(**dp.VARIANTS[variant])
+
+
+def test_occlusion_masks_mark_where_another_instance_is_in_front():
+    """Two square silhouettes: j at 500 mm in crop j (identity map), k at 400 mm in a crop shifted 10 px:
+    k's square lands 10 px left in crop j. j is occluded exactly on the overlap grown by 2 px (within j),
+    k nowhere; with 150 mm of margin nothing is."""
+    from scflow.baseline import occlusion_masks
+
+    S = 64
+    depth = np.zeros((2, S, S))
+    depth[0, 10:40, 10:40] = 500.0
+    depth[1, 20:50, 30:60] = 400.0  # crop k pixel = image pixel + (10, 0)
+    Ms = np.stack([np.eye(3), np.eye(3)])
+    Ms[1, 0, 2] = 10.0
+    occ = occlusion_masks(depth, Ms, margin_mm=10.0, grow_px=2)
+    want = np.zeros((S, S), bool)
+    want[18:52, 18:52] = True  # k's square in crop j (rows 20:50, cols 20:50), grown 2 px
+    want &= depth[0] > 0
+    assert np.array_equal(occ[0], want)
+    assert not occ[1].any()
+    assert not occlusion_masks(depth, Ms, margin_mm=150.0).any()
+
+
+def test_a_second_hypothesis_of_the_same_object_is_not_an_occluder():
+    """Two estimates of one object 20 mm apart in depth, silhouettes overlapping (IoU ~0.8): with their obj_ids
+    neither hides the other; two different objects in the same place do."""
+    from scflow.baseline import occlusion_masks
+
+    S = 64
+    depth = np.zeros((2, S, S))
+    depth[0, 10:40, 10:40] = 500.0
+    depth[1, 10:40, 12:42] = 480.0
+    Ms = np.stack([np.eye(3), np.eye(3)])
+    assert not occlusion_masks(depth, Ms, 10.0, obj_ids=[3, 3]).any()
+    assert occlusion_masks(depth, Ms, 10.0, obj_ids=[3, 4])[0].sum() > 800

@@ -8,13 +8,17 @@ Two measurements, both with the shipped demo refiner (network weights as shipped
 - `choose`: the polish's settings, chosen on the `val` split of the own data (never on a test split): the
   network refines the detector-protocol initial poses (seed 123) once, then each candidate `Params` polishes
   those poses; ADD(-S)-0.1d, AR, ADD(-S)-0.05d and CPU ms per object of each (--only NAME;NAME runs a subset
-  and merges it into the recorded table).
+  and merges it into the recorded table). With --name, --split and --seeds the same on another validation set,
+  e.g. the foreign-like one made by `benchmarks/foreign_split/make_split.py --seed 8` (never a test split),
+  as the mean over several initial-pose draws.
 - `cycles`: on the same `val` split, both protocols, 1-3 network cycles each without and with the polish
   (the shipped settings): how many cycles the polished refiner should run.
 
     python benchmarks/polish/polish_eval.py fixed_point --data /work/data/demo_synth --name own
     python benchmarks/polish/polish_eval.py fixed_point --data /work/data/foreign --name foreign
     python benchmarks/polish/polish_eval.py choose --data /work/data/demo_synth
+    python benchmarks/polish/polish_eval.py choose --data /work/data/foreign_val --split test \
+        --name foreign_val --seeds 123,124 --only "NAME;NAME"
     python benchmarks/polish/polish_eval.py cycles --data /work/data/demo_synth
 
 Results merge into benchmarks/polish/results.json and .md (written atomically). The test-split numbers
@@ -54,6 +58,22 @@ CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless na
     "fitted light, 3 rounds": {"fb_px": 1.0, "fit_light": True, "iters": 3},
     "fitted light, 2 rounds, render blur 0.7 px": {"fb_px": 1.0, "fit_light": True, "iters": 2, "render_blur_px": 0.7},
     "fitted light, 2 rounds, render blur 1.3 px": {"fb_px": 1.0, "fit_light": True, "iters": 2, "render_blur_px": 1.3},
+    # session 11: the other instances of the image, rendered at their current poses, hide what they cover
+    "fitted light, 2 rounds, occlusion": {"fb_px": 1.0, "fit_light": True, "iters": 2, "occlusion": True},
+    "fitted light, 2 rounds, occlusion 5 mm": {
+        "fb_px": 1.0,
+        "fit_light": True,
+        "iters": 2,
+        "occlusion": True,
+        "occlusion_mm": 5.0,
+    },
+    "fitted light, 2 rounds, occlusion 20 mm": {
+        "fb_px": 1.0,
+        "fit_light": True,
+        "iters": 2,
+        "occlusion": True,
+        "occlusion_mm": 20.0,
+    },
 }
 
 
@@ -123,22 +143,39 @@ def choose(args) -> dict:
     from scflow.refine import Refiner, refine_estimates
 
     ds = BopDataset(args.data)
-    split = ds.split("val")
+    split = ds.split(args.split)
+    seeds = [int(x) for x in args.seeds.split(",")]
 
     def score(rows) -> dict:
-        o = evaluate(args.data, "val", rows, vsd="auto")["overall"]
+        o = evaluate(args.data, args.split, rows, vsd="auto")["overall"]
         return {k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")}
 
-    init = perturbed_initial_poses(split, "detector", 123, ds.models_info)
+    def mean(scores: list[dict]) -> dict:
+        return {k: float(np.mean([x[k] for x in scores])) for k in scores[0]}
+
     ref = Refiner.from_checkpoint(args.checkpoint, meshes=ds.models_dir, device="cpu", polish="none")
-    net, _ = refine_estimates(ref, split, init, progress=False)
-    res = {"instances": len(init), "initial": score(init), "network": score(net), "candidates": {}}
+    inits = [perturbed_initial_poses(split, "detector", seed, ds.models_info) for seed in seeds]
+    nets = [refine_estimates(ref, split, init, progress=False)[0] for init in inits]
+    res = {
+        "instances": len(inits[0]),
+        "split": args.split,
+        "seeds": seeds,
+        "initial": mean([score(x) for x in inits]),
+        "network": mean([score(x) for x in nets]),
+        "candidates": {},
+    }
     for name, kw in CANDIDATES.items():
         if args.only and name not in args.only.split(";"):
             continue
         params = dataclasses.replace(Params(iters=1), **kw)
-        rows, s = dis_pnp(split, ds.models_dir, net, params, log=lambda *a, **k: None)
-        res["candidates"][name] = {**score(rows), "params": kw, "cpu_ms_per_object": s["cpu_ms_per_object"]}
+        per_seed, ms = [], []
+        for net in nets:
+            rows, s = dis_pnp(split, ds.models_dir, net, params, log=lambda *a, **k: None)
+            per_seed.append(score(rows))
+            ms.append(s["cpu_ms_per_object"])
+        res["candidates"][name] = {**mean(per_seed), "params": kw, "cpu_ms_per_object": float(np.mean(ms))}
+        if len(seeds) > 1:
+            res["candidates"][name]["per_seed_add_0.1d"] = [x["add_0.1d"] for x in per_seed]
         print(name, res["candidates"][name], flush=True)
     return res
 
@@ -176,7 +213,7 @@ def report(doc: dict) -> str:
 
     lines = ["# The polish stage (`scflow.polish`): why, and its settings (`polish_eval.py`)", ""]
     for name, r in doc.items():
-        if name in ("choose", "cycles"):
+        if name.startswith("choose") or name == "cycles":
             continue
         lines += [
             f"## Started at the GT pose: {name} ({r['instances']} instances; {r['hardware']['cpu']}, CPU)",
@@ -192,11 +229,17 @@ def report(doc: dict) -> str:
             lines.append(f"| {o} | {v['n']} | {cells} |")
         cells = " | ".join(_cell(a) for a in r["all"].values())
         lines += [f"| all | {r['instances']} | {cells} |", ""]
-    if "choose" in doc:
-        c = doc["choose"]
+    for key, c in doc.items():
+        if not key.startswith("choose"):
+            continue
+        where = (
+            "the own data's `val` split" if key == "choose" else f"`{key[7:]}` ({c['split']} split, a validation set)"
+        )
+        seeds = c.get("seeds", [123])
         lines += [
-            f"## Settings, chosen on the own data's `val` split ({c['instances']} instances, detector protocol, "
-            f"seed 123; {c['hardware']['cpu']}, CPU)",
+            f"## Settings, chosen on {where} ({c['instances']} instances, detector protocol, "
+            f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+            f"{': the mean over the draws' if len(seeds) > 1 else ''}; {c['hardware']['cpu']}, CPU)",
             "",
             f"Initial {c['initial']['add_0.1d']:.3f} (AR {c['initial']['ar']:.3f}); the network alone "
             f"{c['network']['add_0.1d']:.3f} (AR {c['network']['ar']:.3f}, "
@@ -206,8 +249,10 @@ def report(doc: dict) -> str:
             "|---|---|---|---|---|",
         ]
         for name, v in c["candidates"].items():
+            per = v.get("per_seed_add_0.1d")
+            each = f" ({' / '.join(f'{x:.3f}' for x in per)})" if per else ""
             lines.append(
-                f"| {name} | {v['add_0.1d']:.3f} | {v['ar']:.3f} | {v['add_0.05d']:.3f} | "
+                f"| {name} | {v['add_0.1d']:.3f}{each} | {v['ar']:.3f} | {v['add_0.05d']:.3f} | "
                 f"{v['cpu_ms_per_object']:.0f} |"
             )
         lines += ["", f"Shipped (`scflow.polish.POLISH_PARAMS`): {dataclasses.asdict(POLISH_PARAMS)}.", ""]
@@ -240,6 +285,8 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default="demo")
     ap.add_argument("--limit", type=int, default=140, help="fixed_point: about this many GT instances")
     ap.add_argument("--only", default=None, help="choose: candidate names separated by ';'")
+    ap.add_argument("--split", default="val", help="choose: the split to choose on (a validation set)")
+    ap.add_argument("--seeds", default="123", help="choose: initial-pose noise seeds, e.g. 123,124")
     ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     import cv2
@@ -255,8 +302,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
     key = args.what if args.what != "fixed_point" else (args.name or Path(args.data).name)
-    if args.what == "choose" and args.only and "choose" in doc:  # a subset: merge into the earlier candidates
-        res["candidates"] = {**doc["choose"]["candidates"], **res["candidates"]}
+    if args.what == "choose" and args.name:  # another validation set (e.g. the foreign-like one)
+        key = f"choose {args.name}"
+    if args.what == "choose" and args.only and key in doc:  # a subset: merge into the earlier candidates
+        res["candidates"] = {**doc[key]["candidates"], **res["candidates"]}
     doc[key] = res
     write_json_atomic(out.with_suffix(".json"), doc)
     write_text_atomic(out.with_suffix(".md"), report(doc))

@@ -44,7 +44,9 @@ class Params:
     the render over the real crop ("black" leaves it on black), render_blur_px (image px) blurs the render
     like a camera, lcn_sigma / lcn_floor the local contrast normalisation (0 = off), fb_px the
     forward-backward check (0 = off). fit_light: render the object under the light fitted to the image
-    (`scflow.shading`; the polish's setting, off for the baseline).
+    (`scflow.shading`; the polish's setting, off for the baseline). occlusion: leave out of the flow, the
+    fit and PnP the pixels where another instance of the same image, rendered at its current pose, is in
+    front by more than occlusion_mm (occlusion_masks).
     seed: correspondence subsampling."""
 
     iters: int = 3
@@ -60,6 +62,8 @@ class Params:
     lcn_floor: float = 12.0
     fb_px: float = 2.0
     fit_light: bool = False
+    occlusion: bool = False
+    occlusion_mm: float = 10.0
     seed: int = 0
 
 
@@ -98,6 +102,34 @@ def flow_pair(
         local_contrast(ren, params.lcn_sigma, params.lcn_floor),
         local_contrast(real, params.lcn_sigma, params.lcn_floor),
     )
+
+
+def occlusion_masks(depth: np.ndarray, Ms: np.ndarray, margin_mm: float, obj_ids=None, grow_px: int = 2) -> np.ndarray:
+    """depth (n,S,S) mm, each instance rendered alone in its own crop (0 off it), Ms (n,3,3) the image ->
+    crop maps -> (n,S,S) bool: pixels of instance j's silhouette where instance k's render, carried into
+    crop j (crop k -> image -> crop j, nearest pixel), is nearer than j's by more than margin_mm; grown by
+    grow_px so the occluder's edge is left out too. obj_ids (n,): an instance of the same object whose
+    silhouette overlaps j's with IoU > 0.5 is taken for a second hypothesis of the same physical object
+    (results often hold several per object), not an occluder."""
+    n, S = depth.shape[0], depth.shape[-1]
+    occ = np.zeros(depth.shape, bool)
+    d32 = np.asarray(depth, np.float32)
+    for j in range(n):
+        sj = d32[j] > 0
+        for k in range(n):
+            if k == j:
+                continue
+            A = (Ms[j] @ np.linalg.inv(Ms[k]))[:2].astype(np.float64)  # crop k -> crop j
+            dk = cv2.warpAffine(d32[k], A, (S, S), flags=cv2.INTER_NEAREST, borderValue=0.0)
+            sk = dk > 0
+            if obj_ids is not None and obj_ids[k] == obj_ids[j]:
+                if (sj & sk).sum() > 0.5 * max(1, (sj | sk).sum()):
+                    continue
+            occ[j] |= sk & sj & (dk < d32[j] - margin_mm)
+        if grow_px > 0 and occ[j].any():
+            k2 = 2 * grow_px + 1
+            occ[j] = (cv2.dilate(occ[j].astype(np.uint8), np.ones((k2, k2), np.uint8)) > 0) & sj
+    return occ
 
 
 def fb_consistent(fwd: np.ndarray, bwd: np.ndarray, tol: float) -> np.ndarray:
@@ -247,13 +279,19 @@ class DisPnP:
             X = depth_to_object_points(depth, ct.K_crop, Tl).numpy()
             real_np = real.permute(0, 2, 3, 1).numpy()
             Ms = ct.M.numpy()
+            if p.occlusion and len(live) > 1:
+                # seen: what of each instance the image can show (its own silhouette less the other
+                # instances in front of it); the render is pasted, fitted and matched only there
+                seen = mask & ~occlusion_masks(depth.numpy(), Ms, p.occlusion_mm, [obj_ids[i] for i in live])
+            else:
+                seen = mask
             if p.fit_light:
-                rgb = self._fit_light(rgb, normals, mask, real_np, Ms)
+                rgb = self._fit_light(rgb, normals, mask, real_np, Ms, seen)
             before = T[live].copy()
             for j, i in enumerate(live):
-                a, b = flow_pair(rgb[j], mask[j], real_np[j], p, float(Ms[j][0, 0]))
+                a, b = flow_pair(rgb[j], seen[j], real_np[j], p, float(Ms[j][0, 0]))
                 flow = self.dis.calc(a, b, None)
-                keep = mask[j]
+                keep = seen[j]
                 if p.fb_px > 0:
                     keep = keep & fb_consistent(flow, self.dis.calc(b, a, None), p.fb_px)
                 p3, p2 = flow_correspondences(flow, X[j], keep, Ms[j])
@@ -280,13 +318,17 @@ class DisPnP:
         normals = ren.normals.cpu().numpy() if fit else None
         return ren.rgb.cpu().numpy(), ren.mask.cpu().numpy(), ren.depth.cpu().double(), normals
 
-    def _fit_light(self, albedo, normals, mask: np.ndarray, real: np.ndarray, Ms: np.ndarray) -> np.ndarray:
-        """(n,S,S,3) albedo renders and their normals -> (n,S,S,3) renders under each crop's fitted light;
-        where the fit has too few pixels, under the renderer's default light (what fit_light=False renders)."""
+    def _fit_light(self, albedo, normals, mask: np.ndarray, real: np.ndarray, Ms: np.ndarray, seen=None) -> np.ndarray:
+        """(n,S,S,3) albedo renders and their normals -> (n,S,S,3) renders under each crop's fitted light,
+        fitted on the `seen` pixels (default: mask); where the fit has too few pixels, under the renderer's
+        default light (what fit_light=False renders)."""
+        seen = mask if seen is None else seen
         out = []
         for j in range(len(albedo)):
             # compare after ~half an image pixel of blur: the image's noise averages out, its edges stay
-            f = fitted_render(albedo[j], normals[j], mask[j], real[j], blur_px=0.5 * float(Ms[j][0, 0]))
+            f = fitted_render(
+                albedo[j], normals[j], mask[j], real[j], blur_px=0.5 * float(Ms[j][0, 0]), fit_mask=seen[j]
+            )
             if f is None:
                 dflt = Light()
                 gains = np.array([[dflt.ambient, dflt.diffuse]] * 3, np.float32)

@@ -14,6 +14,9 @@ Why a classical stage after the network (measured in `benchmarks/polish/`, shipp
 - On weakly textured objects the pattern DIS follows is mostly shading, and a render under a fixed light has
   it in the wrong place: each round renders the object under the light fitted to the image instead
   (`scflow.shading`), and with it a second round converges where it drifted before.
+- Where another object stands in front, the flow there follows the occluder: the image's other instances,
+  rendered at their current poses, mark those pixels, and the flow, the light fit and PnP leave them out
+  (`scflow.baseline.occlusion_masks`). Objects no estimate covers still occlude unseen.
 
 The rounds are `scflow.baseline.DisPnP` with `POLISH_PARAMS` on the Refiner's own renderer and crop points.
 An instance whose PnP fails (too few matches or inliers, or a pose off the image) keeps its pose.
@@ -36,8 +39,11 @@ MODES = ("none", "dis")
 # the baseline's 2 px. Chosen on the own data's val split, never a test split (benchmarks/polish/results.md):
 # the 1 px check took one round from 0.658 to 0.702 ADD(-S)-0.1d at the same cost (larger crops, 320-448 px,
 # gave 0.667-0.690 at 1.5-3x the cost); under the fixed light a second round drifted (0.651), under the fitted
-# one it converges: one round 0.709, two 0.734, three 0.735 (ADD(-S)-0.05d 0.527 -> 0.614 at two).
-POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True)
+# one it converges: one round 0.709, two 0.734, three 0.735 (ADD(-S)-0.05d 0.527 -> 0.614 at two). Leaving
+# out what the image's other instances hide (10 mm margin): own val 0.734 -> 0.746 (paper protocol 0.582 ->
+# 0.600), the foreign-like validation split 0.735 -> 0.775 (mean of two noise draws; 5 / 20 mm margins within
+# noise: 0.746 / 0.750 own, 0.775 / 0.767 foreign-like).
+POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True, occlusion=True)
 
 
 def check_mode(mode: str) -> str:

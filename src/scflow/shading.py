@@ -98,18 +98,26 @@ def fit_light(
 
 
 def fitted_render(
-    albedo: np.ndarray, normals: np.ndarray, mask: np.ndarray, image: np.ndarray, blur_px: float = 0.0
+    albedo: np.ndarray,
+    normals: np.ndarray,
+    mask: np.ndarray,
+    image: np.ndarray,
+    blur_px: float = 0.0,
+    fit_mask: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """albedo (S,S,3) (a render under ALBEDO_LIGHT), normals (S,S,3) (its normals target), mask (S,S) bool,
     image (S,S,3) the real crop -> the render under the light fitted to the image (S,S,3) float32, 0 off the
-    silhouette, or None where the fit had too few pixels. Pixels too dark to fit keep their albedo times the
-    mean shading."""
-    ok = mask & (albedo @ GREY > MIN_ALBEDO)
-    fit = fit_light(albedo, normals, ok, mask, image, blur_px)
+    silhouette, or None where the fit had too few pixels. fit_mask (S,S) bool: the pixels the image shows
+    of the object (default: mask; less where something occludes it). Pixels too dark to fit keep their albedo
+    times the mean shading."""
+    fm = mask if fit_mask is None else fit_mask & mask
+    ok = fm & (albedo @ GREY > MIN_ALBEDO)
+    fit = fit_light(albedo, normals, ok, fm, image, blur_px)
     if fit is None:
         return None
     d, gains = fit
     out = shade(albedo, normals, d, gains)
+    ok = mask & (albedo @ GREY > MIN_ALBEDO)
     dark = mask & ~ok
     out[dark] = np.clip(albedo[dark] * (gains[:, 0] + 0.5 * gains[:, 1]), 0.0, 1.0)
     return out  # 0 off the silhouette: the albedo and the normals are
