@@ -11,8 +11,9 @@ Two measurements, both with the shipped demo refiner (network weights as shipped
   and merges it into the recorded table). With --name, --split and --seeds the same on another validation set,
   e.g. the foreign-like one made by `benchmarks/foreign_split/make_split.py --seed 8` (never a test split),
   as the mean over several initial-pose draws.
-- `cycles`: on the same `val` split, both protocols, 1-3 network cycles each without and with the polish
-  (the shipped settings): how many cycles the polished refiner should run.
+- `cycles`: on the same `val` split (or, with --name/--split/--seeds, another validation set), both protocols,
+  1-3 network cycles each without and with the polish (the shipped settings): how many cycles the polished
+  refiner should run.
 
     python benchmarks/polish/polish_eval.py fixed_point --data /work/data/demo_synth --name own
     python benchmarks/polish/polish_eval.py fixed_point --data /work/data/foreign --name foreign
@@ -20,6 +21,8 @@ Two measurements, both with the shipped demo refiner (network weights as shipped
     python benchmarks/polish/polish_eval.py choose --data /work/data/foreign_val --split test \
         --name foreign_val --seeds 123,124 --only "NAME;NAME"
     python benchmarks/polish/polish_eval.py cycles --data /work/data/demo_synth
+    python benchmarks/polish/polish_eval.py cycles --data /work/data/foreign_val --split test \
+        --name foreign_val --seeds 123,124
 
 Results merge into benchmarks/polish/results.json and .md (written atomically). The test-split numbers
 (network alone and polished, both protocols) are those of benchmarks/demo_refiner/evaluate.py.
@@ -187,19 +190,23 @@ def cycles(args) -> dict:
     from scflow.refine import Refiner, refine_estimates
 
     ds = BopDataset(args.data)
-    split = ds.split("val")
-    res: dict = {"runs": {}}
+    split = ds.split(args.split)
+    seeds = [int(x) for x in args.seeds.split(",")]
+    res: dict = {"runs": {}, "split": args.split, "seeds": seeds}
     for proto in ("detector", "paper"):
-        init = perturbed_initial_poses(split, proto, 123, ds.models_info)
-        res["instances"] = len(init)
+        inits = [perturbed_initial_poses(split, proto, seed, ds.models_info) for seed in seeds]
+        res["instances"] = len(inits[0])
         for c in (1, 2, 3):
             for polish in ("none", "dis"):
                 ref = Refiner.from_checkpoint(
                     args.checkpoint, meshes=ds.models_dir, device="cpu", cycles=c, polish=polish
                 )
-                rows, _ = refine_estimates(ref, split, init, progress=False)
-                o = evaluate(args.data, "val", rows, vsd="auto")["overall"]
-                res["runs"][f"{proto}|{c}|{polish}"] = {k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")}
+                scores = []
+                for init in inits:
+                    rows, _ = refine_estimates(ref, split, init, progress=False)
+                    o = evaluate(args.data, args.split, rows, vsd="auto")["overall"]
+                    scores.append({k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")})
+                res["runs"][f"{proto}|{c}|{polish}"] = {k: float(np.mean([x[k] for x in scores])) for k in scores[0]}
                 print(proto, c, polish, res["runs"][f"{proto}|{c}|{polish}"], flush=True)
     return res
 
@@ -213,7 +220,7 @@ def report(doc: dict) -> str:
 
     lines = ["# The polish stage (`scflow.polish`): why, and its settings (`polish_eval.py`)", ""]
     for name, r in doc.items():
-        if name.startswith("choose") or name == "cycles":
+        if name.startswith(("choose", "cycles")):
             continue
         lines += [
             f"## Started at the GT pose: {name} ({r['instances']} instances; {r['hardware']['cpu']}, CPU)",
@@ -256,24 +263,31 @@ def report(doc: dict) -> str:
                 f"{v['cpu_ms_per_object']:.0f} |"
             )
         lines += ["", f"Shipped (`scflow.polish.POLISH_PARAMS`): {dataclasses.asdict(POLISH_PARAMS)}.", ""]
-    if "cycles" in doc:
-        c = doc["cycles"]
+    for key, c in doc.items():
+        if not key.startswith("cycles"):
+            continue
+        where = (
+            "the own data's `val` split" if key == "cycles" else f"`{key[7:]}` ({c['split']} split, a validation set)"
+        )
+        seeds = c.get("seeds", [123])
         lines += [
-            f"## Network cycles before the polish, on the own data's `val` split ({c['instances']} instances per "
-            f"protocol, seed 123; {c['hardware']['cpu']}, CPU)",
+            f"## Network cycles before the polish, on {where} ({c['instances']} instances per protocol, "
+            f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+            f"{': the mean over the draws' if len(seeds) > 1 else ''}; {c['hardware']['cpu']}, CPU)",
             "",
-            "ADD(-S)-0.1d (BOP AR).",
+            "ADD(-S)-0.1d (BOP AR); the polish is the one shipped when the table was written.",
             "",
             "| protocol | cycles | network alone | network + polish |",
             "|---|---|---|---|",
         ]
-        for key, v in c["runs"].items():
-            proto, cyc, polish = key.split("|")
+        for run, v in c["runs"].items():
+            proto, cyc, polish = run.split("|")
             if polish == "none":
                 w = c["runs"][f"{proto}|{cyc}|dis"]
                 lines.append(
                     f"| {proto} | {cyc} | {v['add_0.1d']:.3f} ({v['ar']:.3f}) | {w['add_0.1d']:.3f} ({w['ar']:.3f}) |"
                 )
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 
@@ -302,8 +316,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
     key = args.what if args.what != "fixed_point" else (args.name or Path(args.data).name)
-    if args.what == "choose" and args.name:  # another validation set (e.g. the foreign-like one)
-        key = f"choose {args.name}"
+    if args.what in ("choose", "cycles") and args.name:  # another validation set (e.g. the foreign-like one)
+        key = f"{args.what} {args.name}"
     if args.what == "choose" and args.only and key in doc:  # a subset: merge into the earlier candidates
         res["candidates"] = {**doc[key]["candidates"], **res["candidates"]}
     doc[key] = res
