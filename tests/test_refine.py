@@ -335,7 +335,8 @@ def demo_synthetic_errors():
 
 def test_demo_checkpoint_cuts_the_median_pose_error_under_the_paper_noise(demo_synthetic_errors):
     """16 instances at the paper's noise, the checkpoint's recommended 2 cycles. Measured (CPU, 1 thread):
-    median ADD/d 0.378 -> 0.052 (x0.14) with the refiner shipped in session 8; 0.091 (x0.24) with session 7's
+    median ADD/d 0.378 -> 0.075 (x0.20) with the refiner shipped in session 11 (2x wider encoder); 0.052 (x0.14)
+    with session 8's; 0.091 (x0.24) with session 7's
     (1 cycle 0.118, 3 cycles 0.054; the session's first wide-head checkpoint gave 0.053); the session-5 one
     gave 0.196 at 1 cycle, the 64 px one before it 0.292. A random or identity network does not move it
     (tests/test_refine_accuracy.py has the demo split and the bugs this kind of test catches)."""
@@ -344,7 +345,8 @@ def test_demo_checkpoint_cuts_the_median_pose_error_under_the_paper_noise(demo_s
 
 
 def test_demo_checkpoint_lifts_the_share_under_a_tenth_of_the_diameter(demo_synthetic_errors):
-    """Share of the 16 instances under 0.1 d: measured 0 -> 10/16 (2 cycles) with the session-8 checkpoint,
+    """Share of the 16 instances under 0.1 d: measured 0 -> 10/16 (2 cycles) with the session-11 checkpoint and
+    with the session-8 one,
     0 -> 8/16 (1 cycle 6/16, 3 cycles 12/16) with session 7's. The bar, +0.4 (7/16), was a strict xfail
     until then: the session-5 checkpoint lifted it only to 3/16."""
     before, after = demo_synthetic_errors

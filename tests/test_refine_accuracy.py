@@ -17,7 +17,7 @@ import torch
 PROTOCOL = "paper"  # initial poses: GT + Euler N(0, 15 deg) each, x/y N(0, 15 mm), z N(0, 50 mm)
 SEEDS = (0, 1)  # two fixed draws of the noise: 160 instances
 CYCLES = 2  # x 3 iterations (the shipped checkpoint's recommended cycles and its iterations)
-MAX_MEDIAN_RATIO = 0.7  # refined / initial median ADD(-S)/d: measured 0.475 (session 8), broken >= 1.04
+MAX_MEDIAN_RATIO = 0.7  # refined / initial median ADD(-S)/d: measured 0.393 (session 11), broken >= 1.04
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +79,10 @@ def demo_errors(demo):
 def test_demo_refiner_reduces_the_median_pose_error_on_the_demo_split(demo_errors):
     """Median ADD(-S)/d of the 160 instances (demo split x SEEDS, paper noise, 2 cycles), initial -> refined.
 
-    Measured (CPU, one thread, refined / initial median): the refiner shipped in session 8 0.338 -> 0.160,
-    ratio 0.475; the wide-head 192 px refiner shipped in session 7 0.338 -> 0.155, ratio 0.460 (the
-    session's first wide-head checkpoint 0.488); the one of session 5 0.338 -> 0.226, ratio 0.671. The
+    Measured (CPU, one thread, refined / initial median): the refiner shipped in session 11 (2x wider
+    encoder) 0.338 -> 0.133, ratio 0.393; the one of session 8 0.338 -> 0.160, ratio 0.475; the wide-head
+    192 px refiner shipped in session 7 0.338 -> 0.155, ratio 0.460 (the session's first wide-head checkpoint
+    0.488); the one of session 5 0.338 -> 0.226, ratio 0.671. The
     numbers below were measured with the 64 px refiner before it (0.338 -> 0.253, ratio 0.749; 0.748 with
     the torch rasteriser instead of GL; per seed, seeds 0-3: 0.726, 0.724, 0.640, 0.730). Each of these
     bugs, put into the code on purpose, failed it:

@@ -654,13 +654,15 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
 
     monkeypatch.chdir(tmp_path)
     demo, demo_cfg, _ = load_model_for_inference("demo")
-    # the shipped one is 192 px with a wider pose head (the README's fine-tune command sets the same)
+    # the shipped one is 192 px with a wider encoder and pose head (the README's fine-tune command sets the same)
     mcfg, _ = get_preset(
         "tiny",
         object_ids=(1,),
         crop_size=demo_cfg.crop_size,
         pose_conv_dim=demo_cfg.pose_conv_dim,
         pose_fc_dims=demo_cfg.pose_fc_dims,
+        enc_widths=demo_cfg.enc_widths,
+        context_widths=demo_cfg.context_widths,
     )
     torch.manual_seed(0)
     model = SCFlow(mcfg)

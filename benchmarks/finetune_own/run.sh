@@ -21,7 +21,8 @@ t() { local s=$(date +%s); "$@"; echo "$(( $(date +%s) - s )) s: $*" >> times.tx
 [ -d my/data/test ] || t "$SC" synth --models my/models --out my/data --split test --images 50 --seed 2
 resume=(); [ -f runs/mine/last.json ] && resume=(--resume)
 t "$SC" train --data my/data --config tiny --model-set crop_size=192 --model-set pose_conv_dim=64 \
-    --model-set pose_fc_dims=256,128 --init-from demo --out runs/mine \
+    --model-set pose_fc_dims=256,128 --model-set enc_widths=16,24,32 --model-set context_widths=8,12,16 \
+    --init-from demo --out runs/mine \
     --steps 1000 --batch-size 16 --lr 1.5e-4 --set pct_start=0.05 --set p_detector_noise=0.5 --set w_flow=1.0 \
     --set w_mask=0.0 --set p_shading=0.5 --set p_blur=0.5 --model-set detach_mask=true \
     --val-data my/data --val-split val --val-every 250 --no-progress "${resume[@]}"
