@@ -137,6 +137,11 @@ def fixed_point(args) -> dict:
     return out
 
 
+def _mean(scores: list[dict]) -> dict:
+    """The per-key mean of several initial-pose draws' scores."""
+    return {k: float(np.mean([x[k] for x in scores])) for k in scores[0]}
+
+
 def choose(args) -> dict:
     from scflow.baseline import Params
     from scflow.baseline import refine_estimates as dis_pnp
@@ -153,9 +158,6 @@ def choose(args) -> dict:
         o = evaluate(args.data, args.split, rows, vsd="auto")["overall"]
         return {k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")}
 
-    def mean(scores: list[dict]) -> dict:
-        return {k: float(np.mean([x[k] for x in scores])) for k in scores[0]}
-
     ref = Refiner.from_checkpoint(args.checkpoint, meshes=ds.models_dir, device="cpu", polish="none")
     inits = [perturbed_initial_poses(split, "detector", seed, ds.models_info) for seed in seeds]
     nets = [refine_estimates(ref, split, init, progress=False)[0] for init in inits]
@@ -163,8 +165,8 @@ def choose(args) -> dict:
         "instances": len(inits[0]),
         "split": args.split,
         "seeds": seeds,
-        "initial": mean([score(x) for x in inits]),
-        "network": mean([score(x) for x in nets]),
+        "initial": _mean([score(x) for x in inits]),
+        "network": _mean([score(x) for x in nets]),
         "candidates": {},
     }
     for name, kw in CANDIDATES.items():
@@ -176,7 +178,7 @@ def choose(args) -> dict:
             rows, s = dis_pnp(split, ds.models_dir, net, params, log=lambda *a, **k: None)
             per_seed.append(score(rows))
             ms.append(s["cpu_ms_per_object"])
-        res["candidates"][name] = {**mean(per_seed), "params": kw, "cpu_ms_per_object": float(np.mean(ms))}
+        res["candidates"][name] = {**_mean(per_seed), "params": kw, "cpu_ms_per_object": float(np.mean(ms))}
         if len(seeds) > 1:
             res["candidates"][name]["per_seed_add_0.1d"] = [x["add_0.1d"] for x in per_seed]
         print(name, res["candidates"][name], flush=True)
@@ -206,13 +208,24 @@ def cycles(args) -> dict:
                     rows, _ = refine_estimates(ref, split, init, progress=False)
                     o = evaluate(args.data, args.split, rows, vsd="auto")["overall"]
                     scores.append({k: o[k] for k in ("add_0.1d", "add_0.05d", "ar")})
-                res["runs"][f"{proto}|{c}|{polish}"] = {k: float(np.mean([x[k] for x in scores])) for k in scores[0]}
+                res["runs"][f"{proto}|{c}|{polish}"] = _mean(scores)
                 print(proto, c, polish, res["runs"][f"{proto}|{c}|{polish}"], flush=True)
     return res
 
 
 def _cell(v: dict) -> str:
     return f"{v['mean_mm']:+.1f} / {v['median_abs_mm']:.1f} / {v['p90_abs_mm']:.1f}"
+
+
+def _where(key: str, c: dict) -> tuple[str, str]:
+    """A `choose` / `cycles` entry's split and initial-pose draws, as the report's headings name them: the bare
+    key is the own data's val split, "KIND NAME" another validation set."""
+    name = key.partition(" ")[2]
+    where = f"`{name}` ({c['split']} split, a validation set)" if name else "the own data's `val` split"
+    seeds = c.get("seeds", [123])
+    if len(seeds) == 1:
+        return where, f"seed {seeds[0]}"
+    return where, f"seeds {', '.join(map(str, seeds))}: the mean over the draws"
 
 
 def report(doc: dict) -> str:
@@ -239,14 +252,10 @@ def report(doc: dict) -> str:
     for key, c in doc.items():
         if not key.startswith("choose"):
             continue
-        where = (
-            "the own data's `val` split" if key == "choose" else f"`{key[7:]}` ({c['split']} split, a validation set)"
-        )
-        seeds = c.get("seeds", [123])
+        where, draws = _where(key, c)
         lines += [
-            f"## Settings, chosen on {where} ({c['instances']} instances, detector protocol, "
-            f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
-            f"{': the mean over the draws' if len(seeds) > 1 else ''}; {c['hardware']['cpu']}, CPU)",
+            f"## Settings, chosen on {where} ({c['instances']} instances, detector protocol, {draws}; "
+            f"{c['hardware']['cpu']}, CPU)",
             "",
             f"Initial {c['initial']['add_0.1d']:.3f} (AR {c['initial']['ar']:.3f}); the network alone "
             f"{c['network']['add_0.1d']:.3f} (AR {c['network']['ar']:.3f}, "
@@ -266,14 +275,10 @@ def report(doc: dict) -> str:
     for key, c in doc.items():
         if not key.startswith("cycles"):
             continue
-        where = (
-            "the own data's `val` split" if key == "cycles" else f"`{key[7:]}` ({c['split']} split, a validation set)"
-        )
-        seeds = c.get("seeds", [123])
+        where, draws = _where(key, c)
         lines += [
-            f"## Network cycles before the polish, on {where} ({c['instances']} instances per protocol, "
-            f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
-            f"{': the mean over the draws' if len(seeds) > 1 else ''}; {c['hardware']['cpu']}, CPU)",
+            f"## Network cycles before the polish, on {where} ({c['instances']} instances per protocol, {draws}; "
+            f"{c['hardware']['cpu']}, CPU)",
             "",
             "ADD(-S)-0.1d (BOP AR); the polish is the one shipped when the table was written.",
             "",
@@ -299,8 +304,8 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default="demo")
     ap.add_argument("--limit", type=int, default=140, help="fixed_point: about this many GT instances")
     ap.add_argument("--only", default=None, help="choose: candidate names separated by ';'")
-    ap.add_argument("--split", default="val", help="choose: the split to choose on (a validation set)")
-    ap.add_argument("--seeds", default="123", help="choose: initial-pose noise seeds, e.g. 123,124")
+    ap.add_argument("--split", default="val", help="choose / cycles: the split to choose on (a validation set)")
+    ap.add_argument("--seeds", default="123", help="choose / cycles: initial-pose noise seeds, e.g. 123,124")
     ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     import cv2

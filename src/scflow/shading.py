@@ -111,13 +111,12 @@ def fitted_render(
     of the object (default: mask; less where something occludes it). Pixels too dark to fit keep their albedo
     times the mean shading."""
     fm = mask if fit_mask is None else fit_mask & mask
-    ok = fm & (albedo @ GREY > MIN_ALBEDO)
-    fit = fit_light(albedo, normals, ok, fm, image, blur_px)
+    bright = albedo @ GREY > MIN_ALBEDO
+    fit = fit_light(albedo, normals, fm & bright, fm, image, blur_px)
     if fit is None:
         return None
     d, gains = fit
     out = shade(albedo, normals, d, gains)
-    ok = mask & (albedo @ GREY > MIN_ALBEDO)
-    dark = mask & ~ok
+    dark = mask & ~bright
     out[dark] = np.clip(albedo[dark] * (gains[:, 0] + 0.5 * gains[:, 1]), 0.0, 1.0)
     return out  # 0 off the silhouette: the albedo and the normals are
