@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 HERE = Path(__file__).resolve().parent
+_SHIPPED = {"fb_px": 1.0, "fit_light": True, "iters": 2, "occlusion": True}
 CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless named)
     "baseline settings, 1 round": {},
     "2 rounds": {"iters": 2},
@@ -77,6 +78,14 @@ CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless na
         "occlusion": True,
         "occlusion_mm": 20.0,
     },
+    # session 12: RANSAC's subsample seeded per instance (from its correspondences; the runs above drew from one
+    # stream shared by all instances), then variance reduction: LM on all correspondences, several draws
+    "shipped (occlusion), RANSAC seed 1": {**_SHIPPED, "seed": 1},
+    "shipped, refit on all": {**_SHIPPED, "refit_all": True},
+    "shipped, refit on all, RANSAC seed 1": {**_SHIPPED, "refit_all": True, "seed": 1},
+    "shipped, 3 draws": {**_SHIPPED, "draws": 3},
+    "shipped, 3 draws, refit on all": {**_SHIPPED, "draws": 3, "refit_all": True},
+    "shipped, all points": {**_SHIPPED, "max_points": 10**6},
 }
 
 
@@ -178,7 +187,12 @@ def choose(args) -> dict:
             rows, s = dis_pnp(split, ds.models_dir, net, params, log=lambda *a, **k: None)
             per_seed.append(score(rows))
             ms.append(s["cpu_ms_per_object"])
-        res["candidates"][name] = {**_mean(per_seed), "params": kw, "cpu_ms_per_object": float(np.mean(ms))}
+        res["candidates"][name] = {
+            **_mean(per_seed),
+            "params": kw,
+            "cpu_ms_per_object": float(np.mean(ms)),
+            "network_add_0.1d": res["network"]["add_0.1d"],  # rows merged from other runs may polish another
+        }
         if len(seeds) > 1:
             res["candidates"][name]["per_seed_add_0.1d"] = [x["add_0.1d"] for x in per_seed]
         print(name, res["candidates"][name], flush=True)
@@ -261,15 +275,18 @@ def report(doc: dict) -> str:
             f"{c['network']['add_0.1d']:.3f} (AR {c['network']['ar']:.3f}, "
             f"ADD(-S)-0.05d {c['network']['add_0.05d']:.3f}).",
             "",
-            "| polish | ADD(-S)-0.1d | AR | ADD(-S)-0.05d | CPU ms/object |",
-            "|---|---|---|---|---|",
+            "The network each row polished: its own ADD(-S)-0.1d in the first column (the shipped network changed"
+            " between sessions; compare rows that polish the same network).",
+            "",
+            "| network alone | polish | ADD(-S)-0.1d | AR | ADD(-S)-0.05d | CPU ms/object |",
+            "|---|---|---|---|---|---|",
         ]
         for name, v in c["candidates"].items():
             per = v.get("per_seed_add_0.1d")
             each = f" ({' / '.join(f'{x:.3f}' for x in per)})" if per else ""
             lines.append(
-                f"| {name} | {v['add_0.1d']:.3f}{each} | {v['ar']:.3f} | {v['add_0.05d']:.3f} | "
-                f"{v['cpu_ms_per_object']:.0f} |"
+                f"| {v['network_add_0.1d']:.3f} | {name} | {v['add_0.1d']:.3f}{each} | {v['ar']:.3f} | "
+                f"{v['add_0.05d']:.3f} | {v['cpu_ms_per_object']:.0f} |"
             )
         lines += ["", f"Shipped (`scflow.polish.POLISH_PARAMS`): {dataclasses.asdict(POLISH_PARAMS)}.", ""]
     for key, c in doc.items():

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import torch
 
+from scflow.pnp import ransac_pnp
 from scflow.render.base import Light
 from scflow.shading import ALBEDO_LIGHT, fitted_render, shade
 
@@ -47,7 +48,9 @@ class Params:
     (`scflow.shading`; the polish's setting, off for the baseline). occlusion: leave out of the flow, the
     fit and PnP the pixels where another instance of the same image, rendered at its current pose, is in
     front by more than occlusion_mm (occlusion_masks).
-    seed: correspondence subsampling."""
+    draws: RANSAC runs on different subsamples (above max_points), the one with most inliers kept;
+    refit_all: each one's pose refined on all correspondences (`scflow.pnp.ransac_pnp`). seed: correspondence
+    subsampling."""
 
     iters: int = 3
     crop_size: int = 256
@@ -64,6 +67,8 @@ class Params:
     fit_light: bool = False
     occlusion: bool = False
     occlusion_mm: float = 10.0
+    draws: int = 1
+    refit_all: bool = False
     seed: int = 0
 
 
@@ -163,48 +168,6 @@ def flow_correspondences(
     return X[vv, uu].astype(np.float64)[keep], uv_img[keep]
 
 
-def pnp_refine(
-    p3: np.ndarray, p2: np.ndarray, K: np.ndarray, T: np.ndarray, params: Params, rng: np.random.Generator
-) -> tuple[np.ndarray | None, int]:
-    """RANSAC-PnP (iterative, started at T (4,4)) on (n,3) model mm / (n,2) image px with the full K
-    -> (new pose (4,4) float64 or None, inlier count). None for too few points or inliers, an OpenCV
-    failure, a non-finite pose or one behind the camera."""
-    n = len(p3)
-    if n < params.min_points:
-        return None, 0
-    if n > params.max_points:
-        sel = rng.choice(n, params.max_points, replace=False)
-        p3, p2 = p3[sel], p2[sel]
-    rvec0, _ = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3], dtype=np.float64))
-    tvec0 = np.ascontiguousarray(T[:3, 3], dtype=np.float64).reshape(3, 1)
-    try:
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            np.ascontiguousarray(p3),
-            np.ascontiguousarray(p2),
-            np.asarray(K, np.float64),
-            None,
-            rvec0.copy(),
-            tvec0.copy(),
-            useExtrinsicGuess=True,
-            iterationsCount=params.ransac_iters,
-            reprojectionError=params.reproj_px,
-            confidence=0.99,
-            flags=cv2.SOLVEPNP_ITERATIVE,
-        )
-    except cv2.error:
-        return None, 0
-    n_in = 0 if inl is None else len(inl)
-    if not ok or n_in < params.min_points:
-        return None, n_in
-    R, _ = cv2.Rodrigues(rvec)
-    t = tvec.reshape(3)
-    if not (np.isfinite(R).all() and np.isfinite(t).all()) or t[2] <= 0:
-        return None, n_in
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = R, t
-    return out, n_in
-
-
 class DisPnP:
     """The baseline on one renderer: `refine_image(image, K, obj_ids, T)` refines an image's instances.
 
@@ -231,7 +194,6 @@ class DisPnP:
         self.renderer = renderer
         self._points_of = points
         self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        self.rng = np.random.default_rng(self.params.seed)
         self._points: dict[int, torch.Tensor] = {}
 
     def prepare(self, obj_ids) -> None:
@@ -295,7 +257,19 @@ class DisPnP:
                 if p.fb_px > 0:
                     keep = keep & fb_consistent(flow, self.dis.calc(b, a, None), p.fb_px)
                 p3, p2 = flow_correspondences(flow, X[j], keep, Ms[j])
-                Tn, _ = pnp_refine(p3, p2, K, T[i], p, self.rng)
+                Tn, _ = ransac_pnp(
+                    p3,
+                    p2,
+                    K,
+                    T[i],
+                    p.reproj_px,
+                    p.ransac_iters,
+                    p.max_points,
+                    p.min_points,
+                    p.draws,
+                    p.refit_all,
+                    p.seed,
+                )
                 if Tn is not None:
                     T[i] = Tn
                     updates[i] += 1
@@ -377,7 +351,6 @@ def _refine_estimates(split, models_dir, estimates, params, warmup, log, backend
         T0 = np.stack([_pose(estimates[r]) for r in rows])
         if warmup and k == 0:
             base.refine_image(image, K, ids, T0)
-            base.rng = np.random.default_rng(base.params.seed)  # the timed run draws as an unwarmed one would
         t0, c0 = time.perf_counter(), time.process_time()
         T, reasons, upd = base.refine_image(image, K, ids, T0)
         dt = time.perf_counter() - t0
