@@ -20,6 +20,23 @@ sys.modules["dis_pnp"] = dp  # dataclasses look the module up by name
 spec.loader.exec_module(dp)
 
 
+def test_crop_real_samples_what_crop_images_samples():
+    """The polish crops the image with OpenCV's affine warp; scflow.crop.crop_images is the reference (the
+    network's crops): the same bilinear samples, grey 0.5 outside the image, blended at its border."""
+    from scflow.baseline import crop_real
+    from scflow.crop import crop_images
+
+    rng = np.random.default_rng(0)
+    img = rng.random((120, 160, 3)).astype(np.float32)
+    # 3x upsampling with a crop half off the top-left corner; a plain shift with a fractional offset
+    Ms = np.array([[[3.1, 0, 40.3], [0, 3.1, 30.7], [0, 0, 1]], [[1.05, 0, -20.2], [0, 1.05, -10.4], [0, 0, 1]]])
+    ref = crop_images(torch.from_numpy(img).permute(2, 0, 1)[None].double(), torch.from_numpy(Ms), 96, pad=0.5)
+    out = crop_real(img, Ms, 96)
+    assert out.shape == (2, 96, 96, 3) and out.dtype == np.float32
+    np.testing.assert_allclose(out, ref.permute(0, 2, 3, 1).numpy(), atol=1e-5)
+    assert np.isclose(out[0, 0, 0], 0.5).all()  # off the image: grey
+
+
 def test_correspondences_map_crop_pixels_back_to_the_image():
     """Zero flow: crop pixel (v, u) -> unmap((u, v)); a flow of (du, dv) crop px moves it by M^-1's scale."""
     from scflow.crop import crop_transform, unmap_points

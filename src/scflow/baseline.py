@@ -109,6 +109,25 @@ def flow_pair(
     )
 
 
+def crop_real(image: np.ndarray, Ms: np.ndarray, size: int) -> np.ndarray:
+    """image (H,W,3) float32 [0,1], Ms (n,3,3) affine image px -> crop px -> (n,size,size,3) float32 crops,
+    grey 0.5 outside the image. The same samples as `scflow.crop.crop_images(..., pad=0.5)` (equal to ~1e-7;
+    `tests/test_baseline.py`), by OpenCV's affine warp at ~1/8 of its cost on one thread."""
+    return np.stack(
+        [
+            cv2.warpAffine(
+                image,
+                np.asarray(M, np.float64)[:2],
+                (size, size),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=(0.5, 0.5, 0.5),
+            )
+            for M in Ms
+        ]
+    )
+
+
 def occlusion_masks(depth: np.ndarray, Ms: np.ndarray, margin_mm: float, obj_ids=None, grow_px: int = 2) -> np.ndarray:
     """depth (n,S,S) mm, each instance rendered alone in its own crop (0 off it), Ms (n,3,3) the image ->
     crop maps -> (n,S,S) bool: pixels of instance j's silhouette where instance k's render, carried into
@@ -214,7 +233,7 @@ class DisPnP:
     ) -> tuple[np.ndarray, list[str | None], list[int]]:
         """image (H,W,3) uint8, K (3,3), N obj_ids, T0 (N,4,4) mm -> (poses (N,4,4) float64, reason per
         instance it was passed through unchanged or None, PnP updates accepted per instance)."""
-        from scflow.crop import crop_images, crop_transform
+        from scflow.crop import crop_transform
         from scflow.geometry import depth_to_object_points
         from scflow.refine import instance_problems
 
@@ -229,18 +248,17 @@ class DisPnP:
         reasons = instance_problems(pts, torch.from_numpy(T), Kt, torch.tensor([[H, W]] * N))
         live = [i for i in range(N) if reasons[i] is None]
         updates = [0] * N
-        img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float()[None] / 255.0
+        img = np.ascontiguousarray(image, np.float32) / 255.0
         for _ in range(p.iters):
             if not live:
                 break
             sel = torch.tensor(live)
             Tl = torch.from_numpy(T[live])
             ct = crop_transform(pts[sel], Tl, Kt[sel], S, scale=p.crop_scale)
-            real = crop_images(img.double(), ct.M, S, pad=0.5).float()  # (n,3,S,S), grey outside the image
+            Ms = ct.M.numpy()
+            real_np = crop_real(img, Ms, S)
             rgb, mask, depth, normals = self._render([obj_ids[i] for i in live], Tl, ct.K_crop)
             X = depth_to_object_points(depth, ct.K_crop, Tl).numpy()
-            real_np = real.permute(0, 2, 3, 1).numpy()
-            Ms = ct.M.numpy()
             if p.occlusion and len(live) > 1:
                 # seen: what of each instance the image can show (its own silhouette less the other
                 # instances in front of it); the render is pasted, fitted and matched only there
