@@ -1,0 +1,107 @@
+"""Judge a training candidate the way the ship is chosen: the refiner as shipped (2 cycles, then the polish) on
+both validation sets, both protocols, never a test split.
+
+    python benchmarks/long_run/judge.py --checkpoint benchmarks/long_run/state_crop192_wideenc4/best.json \
+        --name "M192e4 best (2,750)"
+    python benchmarks/long_run/judge.py --checkpoint demo --name ship
+
+Validation sets: the own data's `val` split (/work/data/demo_synth, noise seed 123) and the foreign-like one
+(`benchmarks/foreign_split/make_split.py --out /work/data/foreign_val --seed 8`, its `test` split, seeds 123 and
+124, the mean reported). A candidate replaces the ship only when it is ahead on all four numbers (own / foreign-
+like, detector / paper ADD(-S)-0.1d). Results merge into judge.json / judge.md beside this file (atomic writes).
+One thread; ~7 CPU-minutes per checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+SETS = (
+    ("own val", "/work/data/demo_synth", "val", (123,)),
+    ("foreign-like val", "/work/data/foreign_val", "test", (123, 124)),
+)
+
+
+def judge(checkpoint: str, sets=SETS, cycles: int = 2) -> dict:
+    """-> {"own val": {"detector": {"add_0.1d", "ar", "per_seed"}, "paper": {...}}, "foreign-like val": ...}."""
+    from scflow.bop.dataset import BopDataset
+    from scflow.eval.api import evaluate
+    from scflow.protocols import perturbed_initial_poses
+    from scflow.refine import Refiner, refine_estimates
+
+    out: dict = {}
+    for name, data, split, seeds in sets:
+        ds = BopDataset(data)
+        sp = ds.split(split)
+        ref = Refiner.from_checkpoint(checkpoint, meshes=ds.models_dir, device="cpu", cycles=cycles, polish="dis")
+        for proto in ("detector", "paper"):
+            scores = []
+            for seed in seeds:
+                rows, _ = refine_estimates(
+                    ref, sp, perturbed_initial_poses(sp, proto, seed, ds.models_info), progress=False
+                )
+                o = evaluate(data, split, rows, vsd="auto")["overall"]
+                scores.append((o["add_0.1d"], o["ar"]))
+            out.setdefault(name, {})[proto] = {
+                "add_0.1d": sum(s[0] for s in scores) / len(scores),
+                "ar": sum(s[1] for s in scores) / len(scores),
+                "per_seed": [s[0] for s in scores],
+            }
+            print(name, proto, out[name][proto], flush=True)
+    return out
+
+
+def report(doc: dict) -> str:
+    lines = [
+        "# Candidates judged as the ship is chosen (`judge.py`): 2 cycles + polish, validation sets only",
+        "",
+        "ADD(-S)-0.1d (BOP AR); foreign-like val: the mean of two noise draws.",
+        "",
+        "| checkpoint | own val detector | own val paper | foreign-like val detector | foreign-like val paper |",
+        "|---|---|---|---|---|",
+    ]
+    for name, r in doc.items():
+        cells = [
+            f"{r['scores'][s][p]['add_0.1d']:.3f} ({r['scores'][s][p]['ar']:.3f})"
+            for s in ("own val", "foreign-like val")
+            for p in ("detector", "paper")
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Checkpoints: " + "; ".join(f"{n}: `{r['checkpoint']}` ({r['hardware']})" for n, r in doc.items()),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True, help="a checkpoint .json, its folder, or demo")
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--out", default=str(HERE / "judge"))
+    args = ap.parse_args(argv)
+    import cv2
+    import torch
+
+    from scflow.hardware import describe
+    from scflow.io_utils import write_json_atomic, write_text_atomic
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    hw = describe()
+    res = {"checkpoint": args.checkpoint, "scores": judge(args.checkpoint), "hardware": f"{hw['cpu']}, CPU"}
+    out = Path(args.out)
+    doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
+    doc[args.name] = res
+    write_json_atomic(out.with_suffix(".json"), doc)
+    write_text_atomic(out.with_suffix(".md"), report(doc))
+    print(report(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
