@@ -30,3 +30,24 @@ def test_bootstrap_interval_covers_the_value_and_a_paired_difference_of_equal_re
     better = {k: {o: (n, n) for o, (_, n) in v.items()} for k, v in a.items()}  # every target hit
     d = conf.bootstrap(better, a, draws=300)["difference"]
     assert d["ci95"][0] > 0 and np.isclose(d["add_0.1d"], 1.0 - r["results"]["add_0.1d"])
+
+
+def test_results_merge_keeps_the_other_entries_and_writes_nothing_when_the_report_fails(tmp_path):
+    import json
+
+    import pytest
+
+    from scflow.io_utils import merge_results
+
+    def report(doc):
+        return "|".join(f"{k}={v}" for k, v in sorted(doc.items()))
+
+    out = tmp_path / "res"
+    assert merge_results(out, "a", 1, report) == "a=1"
+    assert merge_results(out, "b", 2, report) == "a=1|b=2"
+    assert merge_results(out, "a", 3, report) == "a=3|b=2"
+    assert json.loads(out.with_suffix(".json").read_text()) == {"a": 3, "b": 2}
+    with pytest.raises(ZeroDivisionError):
+        merge_results(out, "c", 4, lambda doc: 1 / 0)
+    assert json.loads(out.with_suffix(".json").read_text()) == {"a": 3, "b": 2}
+    assert out.with_suffix(".md").read_text() == "a=3|b=2"

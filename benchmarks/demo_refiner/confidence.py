@@ -16,7 +16,6 @@ Results merge into OUT.json / OUT.md (written atomically), one entry per --name.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -114,18 +113,13 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=2000)
     ap.add_argument("--out", default=str(HERE / "confidence"))
     args = ap.parse_args(argv)
-    from scflow.io_utils import write_json_atomic, write_text_atomic
+    from scflow.io_utils import merge_results
 
     a = image_hits(args.data, args.split, args.results)
     b = image_hits(args.data, args.split, args.against) if args.against else None
     res = bootstrap(a, b, args.draws)
     res["files"] = f"{args.results}" + (f" against {args.against}" if args.against else "")
-    out = Path(args.out)
-    doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
-    doc[args.name] = res
-    write_json_atomic(out.with_suffix(".json"), doc)
-    write_text_atomic(out.with_suffix(".md"), report(doc))
-    print(report(doc))
+    print(merge_results(args.out, args.name, res, report))
     return 0
 
 

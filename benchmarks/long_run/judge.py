@@ -15,7 +15,6 @@ One thread; ~7 CPU-minutes per checkpoint.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -88,18 +87,13 @@ def main(argv=None) -> int:
     import torch
 
     from scflow.hardware import describe
-    from scflow.io_utils import write_json_atomic, write_text_atomic
+    from scflow.io_utils import merge_results
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     hw = describe()
     res = {"checkpoint": args.checkpoint, "scores": judge(args.checkpoint), "hardware": f"{hw['cpu']}, CPU"}
-    out = Path(args.out)
-    doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
-    doc[args.name] = res
-    write_json_atomic(out.with_suffix(".json"), doc)
-    write_text_atomic(out.with_suffix(".md"), report(doc))
-    print(report(doc))
+    print(merge_results(args.out, args.name, res, report))
     return 0
 
 

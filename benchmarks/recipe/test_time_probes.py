@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -115,7 +114,7 @@ def main(argv=None) -> int:
     from scflow.bop.results import read_results_csv
     from scflow.eval.metrics import add_s
     from scflow.hardware import describe
-    from scflow.io_utils import write_json_atomic, write_text_atomic
+    from scflow.io_utils import merge_results
 
     torch.set_num_threads(1)
     init = read_results_csv(Path(args.work) / "init.csv")[: args.limit]
@@ -190,12 +189,7 @@ def main(argv=None) -> int:
     res["wall_s"] = time.time() - t0
     res["hardware"] = describe()
 
-    out = Path(args.out)
-    doc = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
-    doc[args.name] = res
-    write_json_atomic(out.with_suffix(".json"), doc)
-    write_text_atomic(out.with_suffix(".md"), report(doc))
-    print(report(doc))
+    print(merge_results(args.out, args.name, res, report))
     return 0
 
 

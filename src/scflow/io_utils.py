@@ -58,6 +58,19 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2)
     write_text_atomic(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")
 
 
+def merge_results(out: str | os.PathLike, key: str, entry: Any, report) -> str:
+    """A benchmark's results pair OUT.json / OUT.md: entry `key` of OUT.json set to `entry` (the others kept),
+    then OUT.md rewritten as report(doc); both atomic -> that markdown."""
+    out = Path(out)
+    jpath, mpath = out.with_suffix(".json"), out.with_suffix(".md")
+    doc = json.loads(jpath.read_text()) if jpath.is_file() else {}
+    doc[key] = entry
+    md = report(doc)
+    write_json_atomic(jpath, doc)
+    write_text_atomic(mpath, md)
+    return md
+
+
 def check_output_file(path: str | os.PathLike) -> Path:
     """Fail early, before any work, when a file cannot be written at `path` -> the path.
 
