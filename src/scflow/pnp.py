@@ -43,11 +43,12 @@ def ransac_pnp(
     K = np.asarray(K, np.float64)
     rvec0, _ = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3], dtype=np.float64))
     tvec0 = np.ascontiguousarray(T[:3, 3], dtype=np.float64).reshape(3, 1)
-    key = zlib.crc32(np.ascontiguousarray(p2, np.float64).tobytes())
+    sub = n > max_points
+    key = zlib.crc32(np.ascontiguousarray(p2, np.float64).tobytes()) if sub else 0
     best = None
-    for d in range(max(1, draws) if n > max_points else 1):
+    for d in range(max(1, draws) if sub else 1):
         s3, s2 = p3, p2
-        if n > max_points:
+        if sub:
             sel = np.random.default_rng([seed, key, d]).choice(n, max_points, replace=False)
             s3, s2 = p3[sel], p2[sel]
         sol = _ransac(s3, s2, K, rvec0, tvec0, reproj_px, iters)
