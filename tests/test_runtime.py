@@ -55,3 +55,31 @@ def test_cli_threads_bad_value_is_one_line(tmp_path, capsys):
     assert main(["refine", str(tmp_path), "--init", "x.csv", "--out", str(tmp_path / "o.csv"), "--threads", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "threads: must be auto or a number >= 1" in err[0]
+
+
+def test_an_interrupt_that_c_code_turned_into_system_error_is_still_the_interrupt(capsys, monkeypatch):
+    import scflow.commands.models as models_cmd
+    from scflow.cli import main
+    from scflow.runtime import Terminated, as_interrupt
+
+    term = Terminated()
+    wrapped = SystemError("<built-in function str> returned a result with an exception set")
+    wrapped.__cause__ = term
+    twice = SystemError("outer")
+    twice.__cause__ = wrapped
+    assert as_interrupt(wrapped) is term and as_interrupt(twice) is term and as_interrupt(term) is term
+    assert as_interrupt(SystemError("a real bug")) is None and as_interrupt(ValueError()) is None
+
+    def run(args):
+        raise wrapped
+
+    monkeypatch.setattr(models_cmd, "run", run)
+    assert main(["models"]) == 143
+    assert capsys.readouterr().err.strip() == "scflow models: terminated"
+
+    def bug(args):
+        raise SystemError("a real bug")
+
+    monkeypatch.setattr(models_cmd, "run", bug)
+    with pytest.raises(SystemError, match="a real bug"):
+        main(["models"])

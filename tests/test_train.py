@@ -671,8 +671,20 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
     assert all(torch.equal(v, want[k]) for k, v in model.state_dict().items())
 
 
+def _sigterm_swallowed_by_c():
+    """What CPython raises when SIGTERM's handler fires inside Python code called back from C code that then
+    ignores the error (seen once in test_interrupts): SystemError caused by the interrupt."""
+    from scflow.runtime import Terminated
+
+    try:
+        raise Terminated
+    except Terminated as term:
+        raise SystemError("<built-in function str> returned a result with an exception set") from term
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm-inside-c"])
 def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(
-    dataset_root, tmp_path, monkeypatch, capsys, one_thread
+    dataset_root, tmp_path, monkeypatch, capsys, one_thread, how
 ):
     import scflow.train as T
     from scflow.cli import main
@@ -682,7 +694,9 @@ def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(
     def loss_then_ctrl_c(*a, **k):
         calls.append(1)
         if len(calls) == 3:
-            raise KeyboardInterrupt
+            if how == "ctrl-c":
+                raise KeyboardInterrupt
+            _sigterm_swallowed_by_c()
         return real(*a, **k)
 
     monkeypatch.setattr(T, "compute_loss", loss_then_ctrl_c)
@@ -706,6 +720,7 @@ def test_an_interrupted_cli_run_says_where_it_checkpointed_and_how_to_go_on(
         ]
     )
     err = capsys.readouterr().err
-    assert rc == 130
-    assert f"interrupted; checkpointed at step 2 ({out / 'last'}.json): rerun the same command with --resume" in err
+    word = "interrupted" if how == "ctrl-c" else "terminated"
+    assert rc == (130 if how == "ctrl-c" else 143), err
+    assert f"{word}; checkpointed at step 2 ({out / 'last'}.json): rerun the same command with --resume" in err
     assert json.loads((out / "last.json").read_text())["step"] == 2

@@ -230,7 +230,7 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
     from scflow import checkpoint as ckpt
     from scflow.data import make_loader
     from scflow.model.scflow import SCFlow
-    from scflow.runtime import cpu_seconds, resolve_device
+    from scflow.runtime import as_interrupt, cpu_seconds, resolve_device
     from scflow.train import one_cycle, step_seed
 
     _check_options(opts)
@@ -352,10 +352,15 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
             if (ckpt_every and done % ckpt_every == 0) or now - t_ckpt > 60.0 * opts.checkpoint_minutes or done == end:
                 save(done)
                 last_saved, t_ckpt = done, time.perf_counter()
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, SystemError) as caught:
+        err = as_interrupt(caught)
+        if err is None:
+            raise
         if not updating and last_saved != completed:  # keep the progress of the interrupted run
             save(completed)
-        raise
+        if err is caught:
+            raise
+        raise err from None
     finally:
         bar.close()
         log.close()

@@ -118,6 +118,15 @@ def _on_sigterm(signum, frame):
     raise Terminated
 
 
+def as_interrupt(err: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (Ctrl-C or Terminated) that `err` is, or None. A signal handler runs between
+    bytecodes, also inside Python code called back from C (a `__str__`, a hook); C code that then ignores the
+    error turns it into SystemError("... returned a result with an exception set") caused by the interrupt."""
+    while isinstance(err, SystemError) and err.__cause__ is not None:
+        err = err.__cause__
+    return err if isinstance(err, KeyboardInterrupt) else None
+
+
 @contextmanager
 def sigterm_raises():
     """Inside: SIGTERM raises Terminated (exit code 143 from the CLI, 130 for Ctrl-C). Outside the main
@@ -130,6 +139,11 @@ def sigterm_raises():
         old = None
     try:
         yield
+    except SystemError as err:
+        intr = as_interrupt(err)
+        if intr is None:
+            raise
+        raise intr from None
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)

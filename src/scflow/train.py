@@ -24,7 +24,7 @@ import torch
 from scflow.errors import InputError, TrainingError
 from scflow.init_from import init_weights_from
 from scflow.metrics_log import VAL_FIELDS, MetricsLog
-from scflow.runtime import Dist, autocast, check_precision, cpu_seconds, setup_distributed
+from scflow.runtime import Dist, as_interrupt, autocast, check_precision, cpu_seconds, setup_distributed
 
 
 @dataclass
@@ -499,7 +499,10 @@ def train(opts: TrainOptions) -> TrainResult:
                 if done % max(tc.log_every, 1) == 0 or done == run.end:
                     log.flush(done, lr=values["lr"], elapsed_s=clock.elapsed(), cpu_s=clock.train_cpu())
             keeper.after_step(done, progress)
-    except KeyboardInterrupt as err:
+    except (KeyboardInterrupt, SystemError) as caught:
+        err = as_interrupt(caught)
+        if err is None:
+            raise
         if not progress.updating and progress.last_saved != progress.completed:  # keep the interrupted run's progress
             keeper.save(progress.completed)
             progress.last_saved = progress.completed
@@ -509,7 +512,9 @@ def train(opts: TrainOptions) -> TrainResult:
                 if progress.last_saved is not None
                 else "no checkpoint written yet"
             )
-        raise
+        if err is caught:
+            raise
+        raise err from None
     finally:
         bar.close()
         if log is not None:
