@@ -12,11 +12,11 @@ from scflow.polish import MODES, Polisher, check_mode, default_mode
 
 
 @pytest.fixture(scope="module")
-def offset_gt():
+def offset_scene():
     """The first 6 images of the shipped demo split (our renderer, procedural backgrounds): every GT pose
     pushed 12 mm along its viewing ray and turned 1.5 deg about a random axis (a refined pose's typical
-    error), and the shipped polish (POLISH_PARAMS: two rounds, fitted light) from there -> (gt, start,
-    polished, model points (N,P,3), diameters)."""
+    error) -> dict of renderer, points (obj_id -> (P,3)), images, K (I,3,3), index (N,), ids, gt T and
+    start T0 (N,4,4), meshes."""
     from scflow.assets import demo_dataset_dir
     from scflow.bop.dataset import BopDataset
     from scflow.bop.models import load_models
@@ -45,14 +45,51 @@ def offset_gt():
     images = [torch.from_numpy(split.rgb(*k)).permute(2, 0, 1).float() / 255.0 for k in keys]
     K = torch.stack([torch.as_tensor(np.asarray(split.camera(*k)[0], np.float64)) for k in keys])
     index = torch.tensor([keys.index(k) for k, _ in gts])
-    out = Polisher(renderer, pts.__getitem__)(images, K, ids, T0, index, list(range(len(gts))))
-    diam = torch.tensor([meshes[o].diameter for o in ids], dtype=torch.float64)
-    return T, T0, out, torch.stack([pts[o].double() for o in ids]), diam
+    return dict(renderer=renderer, pts=pts, images=images, K=K, index=index, ids=ids, T=T, T0=T0, meshes=meshes)
+
+
+@pytest.fixture(scope="module")
+def offset_gt(offset_scene):
+    """The shipped polish (POLISH_PARAMS) from offset_scene's start poses -> (gt, start, polished, model points
+    (N,P,3), diameters)."""
+    sc = offset_scene
+    ids, T, T0 = sc["ids"], sc["T"], sc["T0"]
+    out = Polisher(sc["renderer"], sc["pts"].__getitem__)(
+        sc["images"], sc["K"], ids, T0, sc["index"], list(range(len(ids)))
+    )
+    diam = torch.tensor([sc["meshes"][o].diameter for o in ids], dtype=torch.float64)
+    return T, T0, out, torch.stack([sc["pts"][o].double() for o in ids]), diam
+
+
+def test_instances_below_the_box_size_keep_their_pose(offset_scene):
+    """min_box_px: an instance whose projected box is smaller keeps its start pose bit for bit; the others
+    are still refined. The threshold is the scene's median box side, so both kinds are present."""
+    import dataclasses
+
+    from scflow.crop import crop_transform
+    from scflow.polish import POLISH_PARAMS
+
+    sc = offset_scene
+    ids, T0 = sc["ids"], sc["T0"]
+    P = torch.stack([sc["pts"][o].double() for o in ids])
+    box = crop_transform(P, T0, sc["K"][sc["index"]], 256, scale=1.0).box
+    side = box[:, 2] - box[:, 0]
+    thr = float(side.median())
+    params = dataclasses.replace(POLISH_PARAMS, min_box_px=thr)
+    out = Polisher(sc["renderer"], sc["pts"].__getitem__, params)(
+        sc["images"], sc["K"], ids, T0, sc["index"], list(range(len(ids)))
+    )
+    small = side < thr
+    assert 5 <= int(small.sum()) <= len(ids) - 5
+    assert torch.equal(out[small], T0[small])
+    moved = (out[~small] - T0[~small]).abs().amax(dim=(1, 2)) > 1e-6
+    assert bool(moved.all()), moved
 
 
 def test_the_polish_takes_most_of_a_depth_error_back(offset_gt):
-    """Median error along the ray 12 mm -> measured 4.7 mm (27 instances; one round under the fixed light:
-    5.8, with the baseline's 2 px forward-backward check 6.1); the bar is 6 mm, and no polish leaves 12. The
+    """Median error along the ray 12 mm -> measured 4.2 mm (27 instances, the two with a box under 60 px kept
+    at their start; without that gate 4.7; one round under the fixed light: 5.8, with the baseline's 2 px
+    forward-backward check 6.1); the bar is 6 mm, and no polish leaves 12. The
     flow is OpenCV's DIS between the render at the start pose and the image, the PnP OpenCV's: this is the
     shipped stage, not a stand-in."""
     T, T0, out, _, _ = offset_gt
@@ -64,8 +101,9 @@ def test_the_polish_takes_most_of_a_depth_error_back(offset_gt):
 
 
 def test_the_polish_lowers_the_pose_error_under_a_tenth_of_the_diameter(offset_gt):
-    """ADD/d on 1000 surface points: the share under 0.1 d rises, measured 16/27 -> 21/27 (one round under
-    the fixed light: 19/27; these small, weakly textured demo objects are where DIS is least precise;
+    """ADD/d on 1000 surface points: the share under 0.1 d rises, measured 16/27 -> 20/27 (21/27 when the two
+    under 60 px are polished too; one round under the fixed light: 19/27; these small, weakly textured demo
+    objects are where DIS is least precise;
     benchmarks/polish/ has the larger splits); the bar is +3/27. The polished poses are rotations (the PnP
     solution, through Rodrigues)."""
     from scflow.geometry import transform_points

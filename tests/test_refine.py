@@ -176,10 +176,16 @@ def rendered_boxes(poses, obj_ids, seed=0):
     return (img * 255).round().astype(np.uint8)
 
 
-def test_polish_runs_after_the_network_on_the_usable_instances(ckpt):
+def test_polish_runs_after_the_network_on_the_usable_instances(ckpt, monkeypatch):
     """polish="dis": the network's iterations are those of the unpolished Refiner, the final poses then move
     (the DIS + PnP polish on an image of the boxes), a passed-through instance stays as given, and the polish
-    has its own timing inside the instances' times."""
+    has its own timing inside the instances' times. These boxes project to under 60 px in the 320x240 image,
+    so the shipped polish leaves them at the network's pose (POLISH_PARAMS.min_box_px); without that gate they
+    are polished."""
+    import dataclasses
+
+    import scflow.polish
+
     gt = GOOD[:2]
     img = rendered_boxes(gt, [1, 2])
     start = np.concatenate([gt, pose(0.0, (0, 0, -500))[None]])
@@ -187,7 +193,13 @@ def test_polish_runs_after_the_network_on_the_usable_instances(ckpt):
     plain = make_refiner(ckpt, iters=2).refine([img], K_IMG, [1, 2, 1], start)
     ref = make_refiner(ckpt, iters=2, polish="dis")
     assert ref.polish == "dis" and make_refiner(ckpt).polish == "none"  # a checkpoint without the record: off
-    res = ref.refine([img], K_IMG, [1, 2, 1], start)
+    assert scflow.polish.POLISH_PARAMS.min_box_px == 60.0
+    gated = ref.refine([img], K_IMG, [1, 2, 1], start)
+    assert torch.equal(gated.poses, plain.poses)
+    monkeypatch.setattr(
+        scflow.polish, "POLISH_PARAMS", dataclasses.replace(scflow.polish.POLISH_PARAMS, min_box_px=0.0)
+    )
+    res = make_refiner(ckpt, iters=2, polish="dis").refine([img], K_IMG, [1, 2, 1], start)
     for a, b in zip(plain.iter_poses, res.iter_poses):
         assert torch.allclose(a, b, atol=1e-5)
     assert torch.allclose(res.confidence, plain.confidence, atol=1e-5)

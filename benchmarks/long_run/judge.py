@@ -15,6 +15,7 @@ One thread; ~7 CPU-minutes per checkpoint.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -59,8 +60,12 @@ def report(doc: dict) -> str:
         "",
         "ADD(-S)-0.1d (BOP AR); foreign-like val: the mean of two noise draws.",
         "",
-        "| checkpoint | own val detector | own val paper | foreign-like val detector | foreign-like val paper |",
-        "|---|---|---|---|---|",
+        "Box gate: the polish's `min_box_px` (instances with a smaller projected box keep the network's pose; shipped",
+        "60 px since session 13, rows without it were judged before).",
+        "",
+        "| checkpoint | box gate | own val detector | own val paper | foreign-like val detector "
+        "| foreign-like val paper |",
+        "|---|---|---|---|---|---|",
     ]
     for name, r in doc.items():
         cells = [
@@ -68,7 +73,8 @@ def report(doc: dict) -> str:
             for s in ("own val", "foreign-like val")
             for p in ("detector", "paper")
         ]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        gate = r.get("polish", {}).get("min_box_px", 0.0)
+        lines.append(f"| {name} | {f'{gate:g} px' if gate else 'none'} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Checkpoints: " + "; ".join(f"{n}: `{r['checkpoint']}` ({r['hardware']})" for n, r in doc.items()),
@@ -88,11 +94,17 @@ def main(argv=None) -> int:
 
     from scflow.hardware import describe
     from scflow.io_utils import merge_results
+    from scflow.polish import POLISH_PARAMS
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     hw = describe()
-    res = {"checkpoint": args.checkpoint, "scores": judge(args.checkpoint), "hardware": f"{hw['cpu']}, CPU"}
+    res = {
+        "checkpoint": args.checkpoint,
+        "scores": judge(args.checkpoint),
+        "polish": dataclasses.asdict(POLISH_PARAMS),
+        "hardware": f"{hw['cpu']}, CPU",
+    }
     print(merge_results(args.out, args.name, res, report))
     return 0
 

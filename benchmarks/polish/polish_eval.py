@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 HERE = Path(__file__).resolve().parent
-_SHIPPED = {"fb_px": 1.0, "fit_light": True, "iters": 2, "occlusion": True}
+_SHIPPED = {"fb_px": 1.0, "fit_light": True, "iters": 2, "occlusion": True}  # session 12's; now + min_box_px 60
 CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless named)
     "baseline settings, 1 round": {},
     "2 rounds": {"iters": 2},
@@ -86,6 +86,10 @@ CANDIDATES = {  # name -> scflow.baseline.Params overrides (iters is 1 unless na
     "shipped, 3 draws": {**_SHIPPED, "draws": 3},
     "shipped, 3 draws, refit on all": {**_SHIPPED, "draws": 3, "refit_all": True},
     "shipped, all points": {**_SHIPPED, "max_points": 10**6},
+    # session 13: an instance whose projected box is under X px keeps the network's pose (shipped: 60)
+    "shipped, box gate 50 px": {**_SHIPPED, "min_box_px": 50.0},
+    "shipped, box gate 60 px": {**_SHIPPED, "min_box_px": 60.0},
+    "shipped, box gate 70 px": {**_SHIPPED, "min_box_px": 70.0},
 }
 
 

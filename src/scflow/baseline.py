@@ -50,7 +50,8 @@ class Params:
     front by more than occlusion_mm (occlusion_masks).
     draws: RANSAC runs on different subsamples (above max_points), the one with most inliers kept;
     refit_all: each one's pose refined on all correspondences (`scflow.pnp.ransac_pnp`). seed: correspondence
-    subsampling."""
+    subsampling. min_box_px: an instance whose projected box (longest side, at its current pose) is smaller
+    keeps its pose (it still occludes the others); 0 refines every instance."""
 
     iters: int = 3
     crop_size: int = 256
@@ -70,6 +71,7 @@ class Params:
     draws: int = 1
     refit_all: bool = False
     seed: int = 0
+    min_box_px: float = 0.0
 
 
 def to_grey(rgb: np.ndarray) -> np.ndarray:
@@ -268,7 +270,10 @@ class DisPnP:
             if p.fit_light:
                 rgb = self._fit_light(rgb, normals, mask, real_np, Ms, seen)
             before = T[live].copy()
+            side = ((ct.box[:, 2] - ct.box[:, 0]) / p.crop_scale).tolist()
             for j, i in enumerate(live):
+                if side[j] < p.min_box_px:
+                    continue
                 a, b = flow_pair(rgb[j], seen[j], real_np[j], p, float(Ms[j][0, 0]))
                 flow = self.dis.calc(a, b, None)
                 keep = seen[j]

@@ -17,6 +17,9 @@ Why a classical stage after the network (measured in `benchmarks/polish/`, shipp
 - Where another object stands in front, the flow there follows the occluder: the image's other instances,
   rendered at their current poses, mark those pixels, and the flow, the light fit and PnP leave them out
   (`scflow.baseline.occlusion_masks`). Objects no estimate covers still occlude unseen.
+- Where the object is small in the image (projected box under 60 px), the 256 px crop magnifies it over 4x and
+  DIS cannot resolve its scale: the polish's losses there are depth errors (median 0.14 d where it lost a pose
+  the network had right, against 0.03 d for the network). Those instances keep the network's pose.
 
 The rounds are `scflow.baseline.DisPnP` with `POLISH_PARAMS` on the Refiner's own renderer and crop points.
 An instance whose PnP fails (too few matches or inliers, or a pose off the image) keeps its pose.
@@ -42,8 +45,11 @@ MODES = ("none", "dis")
 # one it converges: one round 0.709, two 0.734, three 0.735 (ADD(-S)-0.05d 0.527 -> 0.614 at two). Leaving
 # out what the image's other instances hide (10 mm margin): own val 0.734 -> 0.746 (paper protocol 0.582 ->
 # 0.600), the foreign-like validation split 0.735 -> 0.775 (mean of two noise draws; 5 / 20 mm margins within
-# noise: 0.746 / 0.750 own, 0.775 / 0.767 foreign-like).
-POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True, occlusion=True)
+# noise: 0.746 / 0.750 own, 0.775 / 0.767 foreign-like). Instances whose projected box is under 60 px keep the
+# network's pose (session 13, same network poses, detector protocol, share within 0.1 d: own val 0.772 -> 0.790,
+# foreign-like 0.773 -> 0.787, a plateau from 55 to 65 px on both; the judge's BOP scores 0.762 -> 0.784 and
+# 0.794 -> 0.806, paper protocol 0.615 -> 0.634 and 0.557 -> 0.554).
+POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True, occlusion=True, min_box_px=60.0)
 
 
 def check_mode(mode: str) -> str:
