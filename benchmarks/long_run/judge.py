@@ -5,11 +5,12 @@ both validation sets, both protocols, never a test split.
         --name "M192e4 best (2,750)"
     python benchmarks/long_run/judge.py --checkpoint demo --name ship
 
-Validation sets: the own data's `val` split (/work/data/demo_synth, noise seed 123) and the foreign-like one
-(`benchmarks/foreign_split/make_split.py --out /work/data/foreign_val --seed 8`, its `test` split, seeds 123 and
-124, the mean reported). A candidate replaces the ship only when it is ahead on all four numbers (own / foreign-
-like, detector / paper ADD(-S)-0.1d). Results merge into judge.json / judge.md beside this file (atomic writes).
-One thread; ~7 CPU-minutes per checkpoint.
+Validation sets: the own data's `val` split (/work/data/demo_synth) and the foreign-like one
+(`benchmarks/foreign_split/make_split.py --out /work/data/foreign_val --seed 8`, its `test` split), each with two
+initial-pose draws (seeds 123 and 124, the mean reported; until session 13 the own val set had seed 123 only).
+A candidate replaces the ship only when it is ahead on all four numbers (own / foreign-like, detector / paper
+ADD(-S)-0.1d). Results merge into judge.json / judge.md beside this file (atomic writes).
+One thread; ~10 CPU-minutes per checkpoint.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SETS = (
-    ("own val", "/work/data/demo_synth", "val", (123,)),
+    ("own val", "/work/data/demo_synth", "val", (123, 124)),
     ("foreign-like val", "/work/data/foreign_val", "test", (123, 124)),
 )
 
@@ -58,7 +59,7 @@ def report(doc: dict) -> str:
     lines = [
         "# Candidates judged as the ship is chosen (`judge.py`): 2 cycles + polish, validation sets only",
         "",
-        "ADD(-S)-0.1d (BOP AR); foreign-like val: the mean of two noise draws.",
+        "ADD(-S)-0.1d (BOP AR); the mean of two noise draws (own val: one draw, seed 123, in rows before session 13).",
         "",
         "Box gate: the polish's `min_box_px` (instances with a smaller projected box keep the network's pose; shipped",
         "60 px since session 13, rows without it were judged before).",
