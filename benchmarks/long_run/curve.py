@@ -48,6 +48,9 @@ RUNS = {
     "M192c": ("state_crop192_cropscale/val.csv", "M192w2", 1250, "M192c: M192w3 with crop scale U(1.05, 1.15)", 192),
     "M192p": ("state_crop192_coarse/val.csv", "M192w3", 3000, "M192p: M192w4 with 1/4 detector noise", 192),
     "M192e3": ("state_crop192_wideenc3/val.csv", "M192e2", 3000, "M192e3: M192e's 3rd anneal", 192),
+    "M192e4": ("state_crop192_wideenc4/val.csv", "M192e3", 3000, "M192e4: 4th anneal (session-13 ship: 3000)", 192),
+    "M192e5": ("state_crop192_wideenc5/val.csv", "M192e4", 3000, "M192e5: 5th anneal", 192),
+    "M192e6": ("state_crop192_wideenc6/val.csv", "M192e5", 3000, "M192e6: 6th anneal, 2,500 more images", 192),
 }
 
 
@@ -81,7 +84,7 @@ def main(argv=None) -> int:
     rows = {n: read(HERE / spec[0]) for n, spec in RUNS.items() if (HERE / spec[0]).is_file()}
     off = offsets(rows)
     plt.rcParams["axes.prop_cycle"] = plt.cycler(color=plt.cm.tab20.colors)  # one colour per run
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 6.2))
     for name, rs in rows.items():
         x = [(off[name] + r["cpu_s"]) / 3600.0 for r in rs]
         lab = RUNS[name][3]
@@ -100,9 +103,10 @@ def main(argv=None) -> int:
     for ax in axes:
         ax.set_xlabel("cumulative training CPU-hours (2-core AMD EPYC)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=6.5, loc="lower right")
+    handles, labels = axes[0].get_legend_handles_labels()  # one legend under the plots: 20+ runs cover any axes
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False)
     fig.suptitle("Held-out crops of the demo objects (256 per protocol), the shipped refiner's lineage")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.27, 1, 1))
     fig.savefig(args.out, dpi=90)
     print(f"wrote {args.out}")
     return 0
