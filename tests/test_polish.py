@@ -85,6 +85,15 @@ def test_instances_below_the_box_size_keep_their_pose(offset_scene):
     moved = (out[~small] - T0[~small]).abs().amax(dim=(1, 2)) > 1e-6
     assert bool(moved.all()), moved
 
+    # small_keep="depth": the small ones are polished too, then put back at their start depth (z), the polished
+    # rotation and the ray through the polished position kept
+    params = dataclasses.replace(params, small_keep="depth")
+    out_d = Polisher(sc["renderer"], sc["pts"].__getitem__, params)(
+        sc["images"], sc["K"], ids, T0, sc["index"], list(range(len(ids)))
+    )
+    torch.testing.assert_close(out_d[small, 2, 3], T0[small, 2, 3], rtol=0, atol=1e-9)
+    assert float((out_d[small, :3, :3] - T0[small, :3, :3]).abs().max()) > 1e-4
+
 
 def test_the_polish_takes_most_of_a_depth_error_back(offset_gt):
     """Median error along the ray 12 mm -> measured 4.2 mm (27 instances, the two with a box under 60 px kept

@@ -50,8 +50,9 @@ class Params:
     front by more than occlusion_mm (occlusion_masks).
     draws: RANSAC runs on different subsamples (above max_points), the one with most inliers kept;
     refit_all: each one's pose refined on all correspondences (`scflow.pnp.ransac_pnp`). seed: correspondence
-    subsampling. min_box_px: an instance whose projected box (longest side, at its current pose) is smaller
-    keeps its pose (it still occludes the others); 0 refines every instance."""
+    subsampling. min_box_px: an instance whose projected box (longest side, at its start pose) is smaller keeps
+    its pose (small_keep "pose": its DIS and PnP are skipped, it still occludes the others) or only its depth
+    ("depth": refined, then its translation scaled back to the start's z); 0 refines every instance."""
 
     iters: int = 3
     crop_size: int = 256
@@ -72,6 +73,7 @@ class Params:
     refit_all: bool = False
     seed: int = 0
     min_box_px: float = 0.0
+    small_keep: str = "pose"
 
 
 def to_grey(rgb: np.ndarray) -> np.ndarray:
@@ -245,11 +247,18 @@ class DisPnP:
         N = len(obj_ids)
         H, W = image.shape[:2]
         T = np.asarray(T0, np.float64).copy()
+        z0 = T[:, 2, 3].copy()
         Kt = torch.as_tensor(np.asarray(K, np.float64))[None].expand(N, 3, 3)
         pts = torch.stack([self._points[int(o)] for o in obj_ids]).double()
         reasons = instance_problems(pts, torch.from_numpy(T), Kt, torch.tensor([[H, W]] * N))
         live = [i for i in range(N) if reasons[i] is None]
         updates = [0] * N
+        small = set()
+        if p.min_box_px > 0 and live:
+            sel = torch.tensor(live)
+            box = crop_transform(pts[sel], torch.from_numpy(T[live]), Kt[sel], S, scale=1.0).box
+            small = {i for i, b in zip(live, (box[:, 2] - box[:, 0]).tolist()) if b < p.min_box_px}
+        skip = small if p.small_keep == "pose" else set()
         img = np.ascontiguousarray(image, np.float32) / 255.0
         for _ in range(p.iters):
             if not live:
@@ -270,9 +279,8 @@ class DisPnP:
             if p.fit_light:
                 rgb = self._fit_light(rgb, normals, mask, real_np, Ms, seen)
             before = T[live].copy()
-            side = ((ct.box[:, 2] - ct.box[:, 0]) / p.crop_scale).tolist()
             for j, i in enumerate(live):
-                if side[j] < p.min_box_px:
+                if i in skip:
                     continue
                 a, b = flow_pair(rgb[j], seen[j], real_np[j], p, float(Ms[j][0, 0]))
                 flow = self.dis.calc(a, b, None)
@@ -304,6 +312,9 @@ class DisPnP:
                     T[i] = before[j]
                     updates[i] -= 1
             live = [i for i, r in zip(live, again) if r is None]
+        if p.small_keep == "depth":  # the polish's rotation and image-plane position, the start's depth
+            for i in small:
+                T[i, :3, 3] *= z0[i] / T[i, 2, 3]
         return T, reasons, updates
 
     def _render(self, obj_ids: list[int], T: torch.Tensor, K_crop: torch.Tensor):
