@@ -61,8 +61,8 @@ def report(doc: dict) -> str:
         "",
         "ADD(-S)-0.1d (BOP AR); the mean of two noise draws (own val: one draw, seed 123, in rows before session 13).",
         "",
-        "Box gate: the polish's `min_box_px` (instances with a smaller projected box keep the network's pose; shipped",
-        "60 px since session 13, rows without it were judged before).",
+        "Box gate: the polish's `min_box_px` (instances with a smaller projected box keep the network's pose, or with",
+        "`small_keep` depth only its depth; shipped 60 px since session 13, rows without it were judged before).",
         "",
         "| checkpoint | box gate | own val detector | own val paper | foreign-like val detector "
         "| foreign-like val paper |",
@@ -74,8 +74,10 @@ def report(doc: dict) -> str:
             for s in ("own val", "foreign-like val")
             for p in ("detector", "paper")
         ]
-        gate = r.get("polish", {}).get("min_box_px", 0.0)
-        lines.append(f"| {name} | {f'{gate:g} px' if gate else 'none'} | " + " | ".join(cells) + " |")
+        pol = r.get("polish", {})
+        gate = pol.get("min_box_px", 0.0)
+        keep = ", depth only" if pol.get("small_keep") == "depth" else ""
+        lines.append(f"| {name} | {f'{gate:g} px{keep}' if gate else 'none'} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Checkpoints: " + "; ".join(f"{n}: `{r['checkpoint']}` ({r['hardware']})" for n, r in doc.items()),
