@@ -75,6 +75,10 @@ class Params:
     min_box_px: float = 0.0
     small_keep: str = "pose"
 
+    def __post_init__(self):
+        if self.small_keep not in ("pose", "depth"):  # any other spelling would silently polish every instance
+            raise ValueError(f"Params.small_keep must be 'pose' or 'depth', got {self.small_keep!r}")
+
 
 def to_grey(rgb: np.ndarray) -> np.ndarray:
     """(H,W,3) float RGB in [0,1] -> (H,W) uint8 grey (what DIS takes)."""

@@ -47,8 +47,8 @@ MODES = ("none", "dis")
 # 0.600), the foreign-like validation split 0.735 -> 0.775 (mean of two noise draws; 5 / 20 mm margins within
 # noise: 0.746 / 0.750 own, 0.775 / 0.767 foreign-like). Instances whose projected box is under 60 px keep the
 # network's pose (session 13, same network poses, detector protocol, share within 0.1 d: own val 0.772 -> 0.790,
-# foreign-like 0.773 -> 0.787, a plateau from 55 to 65 px on both; the judge's BOP scores 0.762 -> 0.784 and
-# 0.794 -> 0.806, paper protocol 0.615 -> 0.634 and 0.557 -> 0.554).
+# foreign-like 0.773 -> 0.787, a plateau from 55 to 65 px on both; the judge's BOP scores, own val one draw,
+# 0.762 -> 0.784 and 0.794 -> 0.806, paper protocol 0.615 -> 0.634 and 0.557 -> 0.554).
 POLISH_PARAMS = Params(iters=2, fb_px=1.0, fit_light=True, occlusion=True, min_box_px=60.0)
 
 
