@@ -243,7 +243,7 @@ class DisPnP:
         instance it was passed through unchanged or None, PnP updates accepted per instance)."""
         from scflow.crop import crop_transform
         from scflow.geometry import depth_to_object_points
-        from scflow.refine import instance_problems
+        from scflow.instances import instance_problems
 
         p = self.params
         S = p.crop_size

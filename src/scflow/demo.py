@@ -116,7 +116,8 @@ def run_demo(
     from scflow.eval.api import evaluate
     from scflow.io_utils import write_json_atomic
     from scflow.protocols import protocol_noise
-    from scflow.refine import Refiner, refine_estimates
+    from scflow.refine import Refiner
+    from scflow.refine_bop import refine_estimates
 
     t_start = time.perf_counter()
     noise = protocol_noise(protocol)  # an unknown name fails before any work

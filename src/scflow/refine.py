@@ -4,13 +4,13 @@
 images), checks every instance (unusable ones pass through unchanged with a reason), and refines the rest
 in chunks: crop 1.1x around the projected model points, render every instance of the chunk in one renderer
 call at crop size with the crop K, run the network, and repeat `cycles` times from the refined pose.
-`refine_estimates` does the same for BOP19 `PoseEstimate` rows of a BOP split (the `scflow refine` command).
+`scflow.refine_bop.refine_estimates` does the same for BOP19 `PoseEstimate` rows of a BOP split (the `scflow
+refine` command); `scflow.instances` holds the checks.
 """
 
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,12 +21,25 @@ import torch
 from torch import Tensor
 
 from scflow.errors import CheckpointError, InputError, ScflowError
+from scflow.instances import MIN_DEPTH_MM, MIN_VISIBLE_AREA_PX, instance_problems
+from scflow.refine_bop import refine_estimates
 from scflow.runtime import autocast, check_precision, resolve_device
 
-# Below this many pixels of the projected box inside the image a crop holds no usable evidence.
-MIN_VISIBLE_AREA_PX = 100.0
-# Model points nearer than this (mm) to the camera plane make the projection (and the crop) meaningless.
-MIN_DEPTH_MM = 1.0
+# instance_problems and refine_estimates live in their own files (instances.py, refine_bop.py) and stay
+# importable from here, where the library's users and older scripts import them.
+__all__ = [
+    "Refiner",
+    "RefineResult",
+    "chunk_size",
+    "flow_confidence",
+    "default_cycles",
+    "instance_problems",
+    "refine_estimates",
+    "MIN_DEPTH_MM",
+    "MIN_VISIBLE_AREA_PX",
+    "DIAMETER_TOLERANCE",
+]
+
 # A trained object id whose mesh diameter differs from the checkpoint's record by more than this fraction
 # is probably another object given the same id (Refiner.check_objects warns).
 DIAMETER_TOLERANCE = 0.05
@@ -53,53 +66,6 @@ class RefineResult:
     reasons: list[str | None]
     instance_time: Tensor
     timings: dict[str, float] = field(default_factory=dict)
-
-
-def instance_problems(
-    points: Tensor,
-    T: Tensor,
-    K: Tensor,
-    hw: Tensor,
-    min_area: float = MIN_VISIBLE_AREA_PX,
-    min_depth: float = MIN_DEPTH_MM,
-) -> list[str | None]:
-    """Why each instance cannot be refined, or None: points (N,P,3) model mm, T (N,4,4), K (N,3,3),
-    hw (N,2) image (H, W). Checks, in order: non-finite pose or K, a model point behind (or within
-    `min_depth` of) the camera plane, a projected box outside the image, and fewer than `min_area` pixels
-    of the projected box inside the image."""
-    out: list[str | None] = []
-    T, K, points = T.double(), K.double(), points.double()
-    finite = torch.isfinite(T).flatten(1).all(1) & torch.isfinite(K).flatten(1).all(1)
-    Ts = torch.where(finite[:, None, None], T, torch.eye(4, dtype=T.dtype).expand_as(T))
-    Xc = points @ Ts[:, :3, :3].transpose(1, 2) + Ts[:, None, :3, 3]
-    zmin = Xc[..., 2].min(dim=1).values
-    z = Xc[..., 2].clamp_min(1e-9)
-    Ks = torch.where(finite[:, None, None], K, torch.eye(3, dtype=K.dtype).expand_as(K))
-    u = Ks[:, None, 0, 0] * Xc[..., 0] / z + Ks[:, None, 0, 2]
-    v = Ks[:, None, 1, 1] * Xc[..., 1] / z + Ks[:, None, 1, 2]
-    H, W = hw[:, 0].double(), hw[:, 1].double()
-    # Box of pixel-centre coordinates covered; the image spans [-0.5, W-0.5] x [-0.5, H-0.5].
-    x0 = u.min(1).values.clamp(min=-0.5)
-    x1 = torch.minimum(u.max(1).values, W - 0.5)
-    y0 = v.min(1).values.clamp(min=-0.5)
-    y1 = torch.minimum(v.max(1).values, H - 0.5)
-    area = (x1 - x0).clamp_min(0) * (y1 - y0).clamp_min(0)
-    for i in range(T.shape[0]):
-        if not bool(finite[i]):
-            out.append("pose or intrinsics contain NaN/inf")
-        elif float(zmin[i]) < min_depth:
-            out.append(f"behind the camera (nearest model point at z = {float(zmin[i]):.1f} mm)")
-        elif float(x1[i]) <= float(x0[i]) or float(y1[i]) <= float(y0[i]):
-            out.append(
-                f"projects outside the {int(W[i])}x{int(H[i])} image "
-                f"(box u {float(u[i].min()):.0f}..{float(u[i].max()):.0f}, "
-                f"v {float(v[i].min()):.0f}..{float(v[i].max()):.0f})"
-            )
-        elif float(area[i]) < min_area:
-            out.append(f"covers only {float(area[i]):.0f} px of the image (< {min_area:.0f})")
-        else:
-            out.append(None)
-    return out
 
 
 def chunk_size(batch_size: int, crop_size: int, memory_budget_mb: float | None = None) -> int:
@@ -569,107 +535,3 @@ def _is_single_image(images) -> bool:
     if isinstance(images, np.ndarray):
         return images.ndim in (2, 3) and images.dtype != object
     return False
-
-
-# ---------------------------------------------------------------------------------------- BOP pipeline
-
-
-def refine_estimates(
-    refiner: Refiner,
-    split,
-    estimates: list,
-    progress: bool = True,
-    warn: Callable[[str], None] | None = None,
-    images_per_call: int | None = None,
-    where: str = "init",
-    keep_iterations: bool = False,
-):
-    """Refine BOP19 `PoseEstimate` rows of a `BopSplit` (only rgb/ and scene_camera.json are read).
-
-    Rows are grouped by image and several images are refined in one `Refiner.refine` call (up to about
-    `refiner.batch_size` instances). Returns (refined list in input order, summary dict). Each output row
-    keeps its input score; `time` is the image's refinement time in seconds: the sum of its instances'
-    shares of the wall time (crop, render, network, checks; not image loading), identical for all rows of
-    an image. Unusable rows are passed through unchanged and reported through `warn`, one line each, as
-    are trained ids whose mesh diameter does not match the checkpoint (`Refiner.check_objects`);
-    summary["novel_objects"] lists the ids the checkpoint was not trained on.
-    keep_iterations: also return summary["iter_poses"] {row: (iters*cycles,4,4) numpy} and
-    summary["confidence"] {row: float}."""
-    from dataclasses import replace
-
-    from tqdm import tqdm
-
-    warn = warn or (lambda msg: tqdm.write(msg, file=sys.stderr))
-    by_image: dict[tuple[int, int], list[int]] = {}
-    for i, e in enumerate(estimates):
-        by_image.setdefault((int(e.scene_id), int(e.im_id)), []).append(i)
-    novel = refiner.check_objects([e.obj_id for e in estimates], warn=warn)
-    keys = list(by_image)
-    scenes = set(split.scene_ids)
-    known = {s: set(split.image_ids(s)) for s in sorted({k[0] for k in keys}) if s in scenes}
-    for s, im in keys:
-        if im not in known.get(s, ()):
-            raise InputError(f"{where}: row {by_image[(s, im)][0] + 1}", f"scene {s} image {im} is not in the split")
-    out = list(estimates)
-    image_time: dict[tuple[int, int], float] = {}
-    n_pass, stage = 0, {"setup": 0.0, "check": 0.0, "crop": 0.0, "render": 0.0, "network": 0.0, "polish": 0.0}
-    iter_poses: dict[int, np.ndarray] = {}
-    confidence: dict[int, float] = {}
-    per_call = images_per_call or max(1, refiner.batch_size)
-    bar = tqdm(total=len(estimates), unit="obj", desc="refine", disable=not progress, dynamic_ncols=True)
-    try:
-        gi = 0
-        while gi < len(keys):
-            group, n = [], 0
-            while gi < len(keys) and (not group or n + len(by_image[keys[gi]]) <= per_call):
-                group.append(keys[gi])
-                n += len(by_image[keys[gi]])
-                gi += 1
-            imgs, Ks, rows, img_idx = [], [], [], []
-            for j, (s, im) in enumerate(group):
-                imgs.append(split.rgb(s, im))
-                Ks.append(np.asarray(split.camera(s, im)[0], dtype=np.float64))
-                rows += by_image[(s, im)]
-                img_idx += [j] * len(by_image[(s, im)])
-            T = np.tile(np.eye(4), (len(rows), 1, 1))
-            for k, r in enumerate(rows):
-                T[k, :3, :3] = np.asarray(estimates[r].R, dtype=np.float64).reshape(3, 3)
-                T[k, :3, 3] = np.asarray(estimates[r].t, dtype=np.float64).reshape(3)
-            res = refiner.refine(imgs, np.stack(Ks), [estimates[r].obj_id for r in rows], T, img_idx)
-            for key in stage:
-                stage[key] += res.timings.get(key, 0.0)
-            for k, r in enumerate(rows):
-                key = group[img_idx[k]]
-                if keep_iterations:
-                    iter_poses[r] = torch.stack([p[k] for p in res.iter_poses]).numpy()
-                    confidence[r] = float(res.confidence[k])
-                image_time[key] = image_time.get(key, 0.0) + float(res.instance_time[k])
-                if res.reasons[k] is not None:
-                    n_pass += 1
-                    e = estimates[r]
-                    warn(
-                        f"warning: {where}: row {r + 1} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}): "
-                        f"passed through unchanged: {res.reasons[k]}"
-                    )
-                else:
-                    Tk = res.poses[k].numpy()
-                    out[r] = replace(estimates[r], R=Tk[:3, :3].copy(), t=Tk[:3, 3].copy())
-            bar.update(len(rows))
-    finally:
-        bar.close()
-    for key, idxs in by_image.items():
-        for r in idxs:
-            out[r] = replace(out[r], time=image_time.get(key, 0.0))
-    summary = {
-        "instances": len(estimates),
-        "images": len(by_image),
-        "refined": len(estimates) - n_pass,
-        "passed_through": n_pass,
-        "seconds": sum(image_time.values()),
-        "stages_s": stage,
-        "ms_per_object": 1000.0 * sum(image_time.values()) / max(1, len(estimates) - n_pass),
-        "novel_objects": novel,
-    }
-    if keep_iterations:
-        summary["iter_poses"], summary["confidence"] = iter_poses, confidence
-    return out, summary

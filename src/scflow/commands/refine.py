@@ -139,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
     from scflow.bop.results import read_results_csv, write_results_csv
     from scflow.errors import InputError
     from scflow.io_utils import check_output_file
-    from scflow.refine import Refiner, refine_estimates
+    from scflow.refine import Refiner
+    from scflow.refine_bop import refine_estimates
     from scflow import shard as sh
     from scflow.runtime import set_threads
 
