@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from scflow import synth
+from scflow import synth, synth_scene
 from scflow.errors import InputError
 
 W, H = 160, 120  # small images keep the tests fast; the code paths are the same as at 640x480
@@ -107,7 +107,7 @@ def test_round_trip_through_bop_reader(dataset):
         assert split.rgb(0, im_id).shape == (H, W, 3)
         for g in gts:
             np.testing.assert_allclose(g.R @ g.R.T, np.eye(3), atol=1e-9)
-            assert synth.Z_RANGE_MM[0] <= g.t[2] <= synth.Z_RANGE_MM[1]
+            assert synth_scene.Z_RANGE_MM[0] <= g.t[2] <= synth_scene.Z_RANGE_MM[1]
         n_targets += sum(1 for i in infos if i["visib_fract"] >= 0.1)
     targets = split.targets()
     assert sum(t.inst_count for t in targets) == n_targets > 0
@@ -140,7 +140,7 @@ def test_masks_agree_with_depth_and_independent_renders(dataset, renderer):
             assert np.abs(depth[vis] - d_ref[vis]).max() <= synth.DEPTH_SCALE
             # Hidden pixels of the silhouette: something else is in front by more than delta.
             hidden = mask & ~vis & m_ref
-            assert (depth[hidden] < d_ref[hidden] - synth.VISIB_DELTA_MM / 1.5).all()
+            assert (depth[hidden] < d_ref[hidden] - synth_scene.VISIB_DELTA_MM / 1.5).all()
             assert info["px_count_visib"] == vis.sum()
             assert info["px_count_valid"] == mask.sum()
             assert info["px_count_all"] >= mask.sum()
@@ -169,9 +169,9 @@ def test_visib_fract_on_constructed_occlusion_and_truncation():
     TA, TB = np.eye(4), np.eye(4)
     TA[:3, 3] = [-41.3, 3.1, 400.0]
     TB[:3, 3] = [-150.3, 1.7, 600.0]
-    objs = [synth.SceneObject(1, TA), synth.SceneObject(2, TB)]
+    objs = [synth_scene.SceneObject(1, TA), synth_scene.SceneObject(2, TB)]
     radii = {1: math.hypot(20, 20), 2: math.hypot(100, 30)}
-    sc = synth.render_scene(r, objs, radii, K, W, H)
+    sc = synth_scene.render_scene(r, objs, radii, K, W, H)
 
     def rect(T, sx, sy):
         x, y, z = T[:3, 3]
@@ -285,7 +285,7 @@ def test_arrangement_statistics():
     rng = np.random.default_rng(0)
     Rs, zs = [], []
     for _ in range(300):
-        for ob in synth.sample_arrangement(rng, {1: 60.0, 2: 100.0}, K, 640, 480, (3, 5)):
+        for ob in synth_scene.sample_arrangement(rng, {1: 60.0, 2: 100.0}, K, 640, 480, (3, 5)):
             u, v, z = K @ ob.T[:3, 3]
             assert 0 <= u / z < 640 and 0 <= v / z < 480
             Rs.append(ob.T[:3, :3])
@@ -397,7 +397,7 @@ def test_demo_symmetry_holds_for_the_texture():
         r.add_mesh(o, meshes[o])
         axis = np.asarray(infos[o].symmetries_continuous[0]["axis"], float)
         T0 = np.eye(4)
-        T0[:3, :3] = synth.random_rotation(np.random.default_rng(o))
+        T0[:3, :3] = synth_scene.random_rotation(np.random.default_rng(o))
         T0[:3, 3] = [0, 0, 2.5 * infos[o].diameter]
         poses = []
         for ang in (0.0, 0.7, 2.1, 4.0):
