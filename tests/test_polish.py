@@ -95,6 +95,36 @@ def test_instances_below_the_box_size_keep_their_pose(offset_scene):
     assert float((out_d[small, :3, :3] - T0[small, :3, :3]).abs().max()) > 1e-4
 
 
+def test_depth_blend_averages_the_start_and_the_polished_depth(offset_scene, offset_gt):
+    """depth_blend w: each polished instance ends at z = w z_start + (1 - w) z_polished on the ray through its
+    polished position, with the polished rotation (the rounds themselves are unchanged); gated instances keep
+    their start pose bit for bit; w outside [0, 1] is refused."""
+    import dataclasses
+
+    from scflow.baseline import Params
+    from scflow.polish import POLISH_PARAMS
+
+    sc = offset_scene
+    _, T0, polished, _, _ = offset_gt
+    w = 0.25
+    params = dataclasses.replace(POLISH_PARAMS, depth_blend=w)
+    out = Polisher(sc["renderer"], sc["pts"].__getitem__, params)(
+        sc["images"], sc["K"], sc["ids"], T0, sc["index"], list(range(len(sc["ids"])))
+    )
+    kept = (polished - T0).abs().amax(dim=(1, 2)) == 0  # the box gate's (and failed PnP's) instances
+    assert int((~kept).sum()) >= 20
+    assert torch.equal(out[kept], T0[kept])
+    m = ~kept
+    torch.testing.assert_close(out[m, :3, :3], polished[m, :3, :3], rtol=0, atol=1e-12)
+    z_want = w * T0[m, 2, 3] + (1 - w) * polished[m, 2, 3]
+    torch.testing.assert_close(out[m, 2, 3], z_want, rtol=0, atol=1e-9)
+    ray = torch.nn.functional.normalize(polished[m, :3, 3], dim=1)
+    torch.testing.assert_close(torch.nn.functional.normalize(out[m, :3, 3], dim=1), ray, rtol=0, atol=1e-12)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="depth_blend"):
+            Params(depth_blend=bad)
+
+
 def test_the_polish_takes_most_of_a_depth_error_back(offset_gt):
     """Median error along the ray 12 mm -> measured 4.2 mm (27 instances, the two with a box under 60 px kept
     at their start; without that gate 4.7; one round under the fixed light: 5.8, with the baseline's 2 px

@@ -4,6 +4,7 @@ both validation sets, both protocols, never a test split.
     python benchmarks/long_run/judge.py --checkpoint benchmarks/long_run/state_crop192_wideenc4/best.json \
         --name "M192e4 best (2,750)"
     python benchmarks/long_run/judge.py --checkpoint demo --name ship
+    python benchmarks/long_run/judge.py --checkpoint demo --name "ship, depth blend 0.2" --polish-set depth_blend=0.2
 
 Validation sets: the own data's `val` split (/work/data/demo_synth) and the foreign-like one
 (`benchmarks/foreign_split/make_split.py --out /work/data/foreign_val --seed 8`, its `test` split), each with two
@@ -63,8 +64,9 @@ def report(doc: dict) -> str:
         "",
         "Box gate: the polish's `min_box_px` (instances with a smaller projected box keep the network's pose, or with",
         "`small_keep` depth only its depth; shipped 60 px since session 13, rows without it were judged before).",
+        "Depth blend: the polish's `depth_blend`, the network's share of each polished instance's final depth.",
         "",
-        "| checkpoint | box gate | own val detector | own val paper | foreign-like val detector "
+        "| checkpoint | polish: box gate, depth blend | own val detector | own val paper | foreign-like val detector "
         "| foreign-like val paper |",
         "|---|---|---|---|---|---|",
     ]
@@ -77,7 +79,9 @@ def report(doc: dict) -> str:
         pol = r.get("polish", {})
         gate = pol.get("min_box_px", 0.0)
         keep = ", depth only" if pol.get("small_keep") == "depth" else ""
-        lines.append(f"| {name} | {f'{gate:g} px{keep}' if gate else 'none'} | " + " | ".join(cells) + " |")
+        blend = f", depth blend {pol['depth_blend']:g}" if pol.get("depth_blend") else ""
+        cell = (f"{gate:g} px{keep}" if gate else "none") + blend
+        lines.append(f"| {name} | {cell} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Checkpoints: " + "; ".join(f"{n}: `{r['checkpoint']}` ({r['hardware']})" for n, r in doc.items()),
@@ -86,18 +90,40 @@ def report(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def polish_params(base, sets: list[str]):
+    """base `scflow.baseline.Params` with "KEY=VALUE" fields replaced (cast to the field's default's type)."""
+    changes = {}
+    for kv in sets:
+        key, sep, value = kv.partition("=")
+        if not sep or key not in {f.name for f in dataclasses.fields(base)}:
+            raise SystemExit(f"--polish-set {kv!r}: expected KEY=VALUE with KEY a field of scflow.baseline.Params")
+        kind = type(getattr(base, key))
+        changes[key] = value.lower() in ("1", "true", "yes") if kind is bool else kind(value)
+    return dataclasses.replace(base, **changes)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, help="a checkpoint .json, its folder, or demo")
     ap.add_argument("--name", required=True)
     ap.add_argument("--out", default=str(HERE / "judge"))
+    ap.add_argument(
+        "--polish-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="judge with this scflow.baseline.Params field of the polish changed (a candidate setting)",
+    )
     args = ap.parse_args(argv)
     import cv2
     import torch
 
+    import scflow.polish
     from scflow.hardware import describe
     from scflow.io_utils import merge_results
-    from scflow.polish import POLISH_PARAMS
+
+    scflow.polish.POLISH_PARAMS = polish_params(scflow.polish.POLISH_PARAMS, args.polish_set)
+    POLISH_PARAMS = scflow.polish.POLISH_PARAMS
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)

@@ -52,7 +52,11 @@ class Params:
     refit_all: each one's pose refined on all correspondences (`scflow.pnp.ransac_pnp`). seed: correspondence
     subsampling. min_box_px: an instance whose projected box (longest side, at its start pose) is smaller keeps
     its pose (small_keep "pose": its DIS and PnP are skipped, it still occludes the others) or only its depth
-    ("depth": refined, then its translation scaled back to the start's z); 0 refines every instance."""
+    ("depth": refined, then its translation scaled back to the start's z); 0 refines every instance.
+    depth_blend: the start pose's share of every refined instance's final depth (its translation scaled along
+    the ray to z = w z_start + (1 - w) z_refined; 0 keeps the refined depth). Why: where the start is an
+    independent estimate (the network's pose in the polish), two depths with comparable errors average better
+    than either (`benchmarks/polish/README.md`, session 14)."""
 
     iters: int = 3
     crop_size: int = 256
@@ -74,10 +78,13 @@ class Params:
     seed: int = 0
     min_box_px: float = 0.0
     small_keep: str = "pose"
+    depth_blend: float = 0.0
 
     def __post_init__(self):
         if self.small_keep not in ("pose", "depth"):  # any other spelling would silently polish every instance
             raise ValueError(f"Params.small_keep must be 'pose' or 'depth', got {self.small_keep!r}")
+        if not 0.0 <= self.depth_blend <= 1.0:
+            raise ValueError(f"Params.depth_blend must be in [0, 1], got {self.depth_blend!r}")
 
 
 def to_grey(rgb: np.ndarray) -> np.ndarray:
@@ -316,9 +323,13 @@ class DisPnP:
                     T[i] = before[j]
                     updates[i] -= 1
             live = [i for i, r in zip(live, again) if r is None]
-        if p.small_keep == "depth":  # the polish's rotation and image-plane position, the start's depth
-            for i in small:
-                T[i, :3, 3] *= z0[i] / T[i, 2, 3]
+        for i in range(N):
+            if reasons[i] is not None or i in skip:
+                continue
+            # the refined rotation and image-plane position; the depth the start's share w of the two
+            w = 1.0 if (i in small and p.small_keep == "depth") else p.depth_blend
+            if w > 0:
+                T[i, :3, 3] *= (w * z0[i] + (1.0 - w) * T[i, 2, 3]) / T[i, 2, 3]
         return T, reasons, updates
 
     def _render(self, obj_ids: list[int], T: torch.Tensor, K_crop: torch.Tensor):
