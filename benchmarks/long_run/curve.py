@@ -51,6 +51,7 @@ RUNS = {
     "M192e4": ("state_crop192_wideenc4/val.csv", "M192e3", 3000, "M192e4: 4th anneal (session-13 ship: 3000)", 192),
     "M192e5": ("state_crop192_wideenc5/val.csv", "M192e4", 3000, "M192e5: 5th anneal", 192),
     "M192e6": ("state_crop192_wideenc6/val.csv", "M192e5", 3000, "M192e6: 6th anneal, 2,500 more images", 192),
+    "M192e7": ("state_crop192_wideenc7/val.csv", "M192e6", 3000, "M192e7: 7th anneal, 2,500 more images", 192),
 }
 
 
