@@ -54,9 +54,9 @@ class Params:
     its pose (small_keep "pose": its DIS and PnP are skipped, it still occludes the others) or only its depth
     ("depth": refined, then its translation scaled back to the start's z); 0 refines every instance.
     depth_blend: the start pose's share of every refined instance's final depth (its translation scaled along
-    the ray to z = w z_start + (1 - w) z_refined; 0 keeps the refined depth). Why: where the start is an
-    independent estimate (the network's pose in the polish), two depths with comparable errors average better
-    than either (`benchmarks/polish/README.md`, session 14)."""
+    the ray to z = w z_start + (1 - w) z_refined; 0 keeps the refined depth): for a start that is an
+    independent estimate (the network's pose in the polish). Measured at 0.2: better from detector-like starts,
+    worse from the paper protocol's, so off by default (`benchmarks/polish/README.md`, session 14)."""
 
     iters: int = 3
     crop_size: int = 256
