@@ -35,7 +35,7 @@ def hardware() -> dict:
 
 def in_memory_rate(n: int, width: int, height: int, k: int) -> dict:
     """images/s of render_image alone (no PNG encoding, no disk), and the share of the render call."""
-    from scflow import synth
+    from scflow import synth_scene
     from scflow.assets import demo_models_dir
     from scflow.bop.models import load_models
     from scflow.render.base import create_renderer
@@ -45,9 +45,9 @@ def in_memory_rate(n: int, width: int, height: int, k: int) -> dict:
     for o, m in meshes.items():
         r.add_mesh(o, m)
     radii = {o: float(np.linalg.norm(m.vertices.astype(np.float64), axis=1).max()) for o, m in meshes.items()}
-    K = synth.default_K(width, height)
-    df = synth.distance_factor(K, height, width)
-    noise = synth.noise_bank(0, height, width)
+    K = synth_scene.default_K(width, height)
+    df = synth_scene.distance_factor(K, height, width)
+    noise = synth_scene.noise_bank(0, height, width)
     spent = {"render": 0.0}
     real = r.render
 
@@ -58,11 +58,11 @@ def in_memory_rate(n: int, width: int, height: int, k: int) -> dict:
         return out
 
     r.render = timed
-    synth.render_image(r, np.random.default_rng(0), radii, K, width, height, (k, k), None, df, noise)  # warm-up
+    synth_scene.render_image(r, np.random.default_rng(0), radii, K, width, height, (k, k), None, df, noise)  # warm-up
     spent["render"] = 0.0
     t0 = time.perf_counter()
     for i in range(n):
-        synth.render_image(r, np.random.default_rng([1, i]), radii, K, width, height, (k, k), None, df, noise)
+        synth_scene.render_image(r, np.random.default_rng([1, i]), radii, K, width, height, (k, k), None, df, noise)
     dt = time.perf_counter() - t0
     return {"images_per_s": n / dt, "ms_per_image": 1000 * dt / n, "render_call_ms": 1000 * spent["render"] / n}
 

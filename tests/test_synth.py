@@ -100,7 +100,7 @@ def test_round_trip_through_bop_reader(dataset):
     n_targets = 0
     for im_id in split.image_ids(0):
         K, scale = split.camera(0, im_id)
-        np.testing.assert_allclose(K, synth.default_K(W, H))
+        np.testing.assert_allclose(K, synth_scene.default_K(W, H))
         assert scale == synth.DEPTH_SCALE
         gts, infos = split.gt(0, im_id), split.gt_info(0, im_id)
         assert 3 <= len(gts) == len(infos) <= 4
@@ -204,7 +204,7 @@ def test_composite_closed_form():
     masks[0, :, :2], depths[0, :, :2] = True, 500.0
     masks[1, :, :4], depths[1, :, :4] = True, 503.0  # within delta behind object 0: still visible (BOP)
     depths[1, :2, :4] = 520.0
-    front, scene, visib = synth.composite(depths, masks, np.ones((4, 5), np.float32), delta=5.0)
+    front, scene, visib = synth_scene.composite(depths, masks, np.ones((4, 5), np.float32), delta=5.0)
     assert (front[:, :2] == 0).all() and (front[:, 2:4] == 1).all()
     assert (scene[:, :2] == 500).all() and (scene[:, 4] == 0).all()
     assert visib[1].sum() == 8 + 4  # the 4x2 columns it owns + 2x2 pixels only 3 mm behind object 0
@@ -281,7 +281,7 @@ def test_scenes_split_at_images_per_scene_and_train_has_no_targets(models, tmp_p
 
 def test_arrangement_statistics():
     """Depths in 300-1000 mm, projected centres inside the image, rotations uniform (mean R ~ 0)."""
-    K = synth.default_K(640, 480)
+    K = synth_scene.default_K(640, 480)
     rng = np.random.default_rng(0)
     Rs, zs = [], []
     for _ in range(300):
@@ -486,4 +486,7 @@ def test_cli_warns_objects_that_cannot_fit_the_camera_distances(tmp_path, capsys
     from scflow.assets import demo_models_dir
 
     infos = load_models_info(demo_models_dir() / "models_info.json")
-    assert synth.fit_warnings({o: i.diameter for o, i in infos.items()}, synth.default_K(640, 480), 640, 480) == []
+    assert (
+        synth_scene.fit_warnings({o: i.diameter for o, i in infos.items()}, synth_scene.default_K(640, 480), 640, 480)
+        == []
+    )

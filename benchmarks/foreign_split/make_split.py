@@ -455,7 +455,7 @@ class ForeignImage:
 
 
 def make_image(pr: PyRenderer, rng: np.random.Generator, obj_ids, radii, K, photos, dist_factor) -> ForeignImage:
-    from scflow.synth import composite, gt_info_entry
+    from scflow.synth_scene import composite, gt_info_entry
 
     W, H = pr.W, pr.H
     objects = sample_arrangement(rng, obj_ids, radii, K, W, H)
@@ -564,7 +564,8 @@ def main(argv=None) -> int:
     from scflow.bop import scene as bop_scene
     from scflow.bop.models import load_models_info
     from scflow.io_utils import write_json_atomic
-    from scflow.synth import default_K, distance_factor, write_test_targets
+    from scflow.synth import write_test_targets
+    from scflow.synth_scene import default_K, distance_factor
 
     t0 = time.perf_counter()
     models_dir = Path(demo_models_dir())

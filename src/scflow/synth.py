@@ -21,14 +21,12 @@ import numpy as np
 
 from scflow.backgrounds import ImageBackgrounds
 from scflow.errors import InputError
-from scflow.synth_scene import (  # noqa: F401 (default_K, distance_factor, composite, gt_info_entry: public here too)
+from scflow.synth_scene import (
     SceneObject,
     SynthImage,
-    composite,
     default_K,
     distance_factor,
     fit_warnings,
-    gt_info_entry,
     noise_bank,
     render_image,
 )
