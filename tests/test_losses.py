@@ -15,6 +15,7 @@ from scflow.losses import (
     pose_point_loss,
     sequence_loss,
     sequence_weights,
+    size_weights,
     visibility_target,
 )
 
@@ -155,6 +156,43 @@ def test_sequence_weights_and_loss_by_hand():
     )
     assert total2.item() == pytest.approx(sum(w[k] * 0.1 * lf[k] for k in range(3)), rel=1e-5)
     assert comps2["pose"].item() == 0.0
+
+
+def test_size_weights_and_weighted_sequence_loss_by_hand():
+    side = torch.tensor([240.0, 120.0, 60.0, 30.0])
+    # ref 120 px, cap 3: 240 -> 1 (not below 1), 120 -> 1, 60 -> 2, 30 -> 4 capped at 3
+    assert size_weights(side, 120.0, 3.0).tolist() == pytest.approx([1.0, 1.0, 2.0, 3.0])
+    assert size_weights(side, 0.0, 3.0).tolist() == [1.0] * 4
+    # Two samples: pose losses 0.1 and 0.3 (shift 10 and 30 mm, diameter 100), flow losses 1 and 3, weights
+    # 1 and 2 -> per-term means (0.1 + 0.6) / 2 and (1 + 6) / 2.
+    B, S = 2, 4
+    pts = torch.randn(B, 50, 3) * 10
+    T_gt = _pose(B=2)
+    T_pred = make_pose(torch.eye(3).repeat(2, 1, 1), torch.tensor([[10.0, 0.0, 800.0], [30.0, 0.0, 800.0]]))
+    flow = torch.zeros(B, 2, S, S)
+    flow[0, 0], flow[1, 0] = 1.0, 3.0
+    valid = torch.ones(B, S, S, dtype=torch.bool)
+    cfg = TrainConfig(gamma=0.8, w_pose=10.0, w_flow=0.1, w_mask=0.0)
+    args = (T_gt, pts, torch.tensor([100.0, 100.0]), None, torch.zeros(B, 2, S, S), valid, valid, cfg)
+    out = {"poses": [T_pred], "flows": [flow], "masks": []}
+    w = torch.tensor([1.0, 2.0])
+    total, comps = sequence_loss(out, *args, sample_weight=w)
+    assert comps["pose"].item() == pytest.approx(0.35, rel=1e-5)
+    assert comps["flow"].item() == pytest.approx(3.5, rel=1e-5)
+    assert total.item() == pytest.approx(10 * 0.35 + 0.1 * 3.5, rel=1e-5)
+    # Unit weights are the unweighted loss.
+    t1, _ = sequence_loss(out, *args, sample_weight=torch.ones(2))
+    t0, _ = sequence_loss(out, *args)
+    assert t1.item() == pytest.approx(t0.item(), rel=1e-6) == pytest.approx(10 * 0.2 + 0.1 * 2.0, rel=1e-5)
+
+
+def test_size_weight_settings_are_validated():
+    from scflow.errors import InputError
+
+    with pytest.raises(InputError, match="small_ref_px"):
+        TrainConfig(small_ref_px=-1.0)
+    with pytest.raises(InputError, match="small_max_weight >= 1"):
+        TrainConfig(small_ref_px=120.0, small_max_weight=0.5)
 
 
 def test_sequence_loss_gradient_reaches_pose():

@@ -165,6 +165,21 @@ def test_sample_geometry_is_consistent(dataset_root):
     ren = r.render(b["obj_id"].tolist(), b["T0"], b["K"], (mcfg.crop_size,) * 2)
     assert bool((ren.mask.flatten(1).sum(1) > 0.1 * mcfg.crop_size**2).all())
     assert b["real"].shape == (16, 3, 64, 64) and 0.0 <= float(b["real"].min()) and float(b["real"].max()) <= 1.0
+    # crop_px, the crop's side in image pixels: the object's projected extent in the original image (with the
+    # image's own K) equals its extent in the crop scaled by crop_px / S.
+    from scflow.data import sample_rngs
+    from scflow.geometry import project, transform_points
+
+    for j in range(4):
+        i = int(sample_rngs(ds.seed, j)[0].integers(len(ds.index)))
+        src = ds.sources[int(ds.index.source[i])]
+        K = torch.as_tensor(np.asarray(src.split.camera(int(ds.index.scene[i]), int(ds.index.image[i]))[0]))
+        P = transform_points(b["T0"][j : j + 1].double(), b["points"][j : j + 1].double())
+        ext = lambda uv: float((uv.amax(-2) - uv.amin(-2)).amax())  # noqa: E731
+        in_image = ext(project(P, K[None].double()))
+        in_crop = ext(project(P, b["K"][j : j + 1].double()))
+        assert in_crop * float(b["crop_px"][j]) / mcfg.crop_size == pytest.approx(in_image, rel=1e-3)
+        assert 1.0 - 1e-3 <= float(b["crop_px"][j]) / in_image <= tc.crop_scale[1] + 1e-3
 
 
 def test_shading_augmentation_closed_form_and_replay():

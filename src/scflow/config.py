@@ -152,6 +152,12 @@ class TrainConfig:
     hsv_jitter: tuple = (0.02, 0.3, 0.3)  # max |dh| (fraction of a turn), relative s, v jitter
     noise_std: float = 0.02  # Gaussian pixel noise (images in [0,1])
     p_blur: float = 0.2
+    # Weight of a sample in the loss by how small its object is in the image: a crop whose side spans
+    # fewer than small_ref_px image pixels weighs small_ref_px / side, at most small_max_weight (0 = off,
+    # every sample weighs 1). The classical polish fixes the large objects; the network's pose is kept on
+    # the small ones, where it is least accurate (benchmarks/polish/README.md, session 14).
+    small_ref_px: float = 0.0
+    small_max_weight: float = 3.0
     p_shading: float = 0.0  # other lighting on the real crop (augment.shade_lighting); 0 = off
     shading_std: float = 0.25
     amp: str = "none"  # network autocast: "none" (fp32) | "bf16" (CPU AMX / GPU) | "fp16" (CUDA, with
@@ -171,6 +177,11 @@ class TrainConfig:
             )
         if not 0.0 <= self.p_detector_noise <= 1.0:
             raise InputError("config.p_detector_noise", f"must be in [0, 1], got {self.p_detector_noise}")
+        if self.small_ref_px < 0 or self.small_max_weight < 1:
+            raise InputError(
+                "config.small_ref_px",
+                f"needs small_ref_px >= 0 and small_max_weight >= 1, got {self.small_ref_px}, {self.small_max_weight}",
+            )
         if self.pose_loss not in ("points", "disentangled"):
             raise InputError("config.pose_loss", f"must be 'points' or 'disentangled', got {self.pose_loss!r}")
         if self.pose_norm not in ("l1", "l2"):

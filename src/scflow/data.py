@@ -235,6 +235,8 @@ class CropDataset(torch.utils.data.Dataset):
             "diameter": torch.tensor(self.objects.diameters[oi], dtype=torch.float32),
             "symmetric": torch.tensor(self.objects.symmetric[oi]),
             "k": torch.tensor(int(k), dtype=torch.long),
+            # The crop's side in image pixels: how small the object is in the image (losses.size_weights).
+            "crop_px": torch.tensor(self.S * float(K[0, 0, 0]) / float(ct.K_crop[0, 0, 0]), dtype=torch.float32),
         }
 
 

@@ -99,22 +99,34 @@ def disentangled_pose_loss(
     return _normalise(loss, diameter)
 
 
-def _masked_mean_per_sample(err: Tensor, region: Tensor, like: Tensor) -> Tensor:
-    """err, region (B,H,W) -> mean over samples (with any region pixel) of the per-sample region mean."""
+def _masked_mean_per_sample(err: Tensor, region: Tensor, like: Tensor, weight: Tensor | None = None) -> Tensor:
+    """err, region (B,H,W), weight (B,) or None -> mean over samples (with any region pixel) of the
+    per-sample region mean, each sample's mean times its weight."""
     region = region.to(err.dtype)
     n = region.flatten(1).sum(1)
     per = (err * region).flatten(1).sum(1) / n.clamp_min(1.0)
+    if weight is not None:
+        per = per * weight.to(per.dtype)
     has = n > 0
     if not bool(has.any()):
         return like.sum() * 0.0  # keeps the graph connected when nothing is supervised
     return per[has].mean()
 
 
-def flow_loss(flow_pred: Tensor, flow_gt: Tensor, valid: Tensor) -> Tensor:
-    """L1 endpoint error |du| + |dv| over valid pixels: flow_pred, flow_gt (B,2,H,W), valid (B,H,W)
-    -> scalar (per-sample mean over its valid pixels, then mean over samples that have any)."""
+def size_weights(crop_px: Tensor, ref_px: float, max_weight: float) -> Tensor:
+    """Per-sample loss weight by how small the object is in the image: crop_px (B,) the crop's side in
+    image pixels -> (B,) ref_px / crop_px clamped to [1, max_weight]; ref_px = 0 -> all ones."""
+    if ref_px <= 0:
+        return torch.ones_like(crop_px)
+    return (ref_px / crop_px.clamp_min(1e-6)).clamp(1.0, max_weight)
+
+
+def flow_loss(flow_pred: Tensor, flow_gt: Tensor, valid: Tensor, weight: Tensor | None = None) -> Tensor:
+    """L1 endpoint error |du| + |dv| over valid pixels: flow_pred, flow_gt (B,2,H,W), valid (B,H,W),
+    weight (B,) or None -> scalar (per-sample mean over its valid pixels, times the sample's weight, then
+    mean over samples that have any)."""
     err = (flow_pred - flow_gt).abs().sum(1)
-    return _masked_mean_per_sample(err, valid.bool(), flow_pred)
+    return _masked_mean_per_sample(err, valid.bool(), flow_pred, weight)
 
 
 def visibility_target(render_mask: Tensor, valid: Tensor) -> Tensor:
@@ -122,13 +134,13 @@ def visibility_target(render_mask: Tensor, valid: Tensor) -> Tensor:
     return (render_mask.bool() & valid.bool()).float()
 
 
-def mask_loss(mask_pred: Tensor, target: Tensor, region: Tensor | None = None) -> Tensor:
+def mask_loss(mask_pred: Tensor, target: Tensor, region: Tensor | None = None, weight: Tensor | None = None) -> Tensor:
     """L1 between the predicted visibility (B,1,H,W) in [0,1] and target (B,H,W), over `region` (B,H,W)
-    (default: every pixel) -> scalar (per-sample mean, then batch mean)."""
+    (default: every pixel), weight (B,) or None -> scalar (per-sample mean times its weight, then batch mean)."""
     err = (mask_pred[:, 0] - target.to(mask_pred.dtype)).abs()
     if region is None:
         region = torch.ones_like(err, dtype=torch.bool)
-    return _masked_mean_per_sample(err, region.bool(), mask_pred)
+    return _masked_mean_per_sample(err, region.bool(), mask_pred, weight)
 
 
 def sequence_weights(n: int, gamma: float) -> list[float]:
@@ -146,13 +158,15 @@ def sequence_loss(
     flow_valid: Tensor,
     render_mask: Tensor,
     cfg: TrainConfig | None = None,
+    sample_weight: Tensor | None = None,
 ) -> tuple[Tensor, dict]:
     """sum_k gamma^(N-k) (w_pose L_pose^k + w_flow L_flow^k + w_mask L_mask^k) over the N iterations.
 
     outputs: SCFlow.forward's dict (empty `poses` -> no pose term, e.g. PnP variants in training; empty
     `masks` -> no mask term). T_gt (B,4,4); points (B,N,3) model mm; diameter (B,) mm; symmetric (B,) bool;
     flow_gt (B,2,S,S), flow_valid (B,S,S) from geometry.gt_flow; render_mask (B,S,S) = depth0 > 0.
-    The mask loss is taken over the rendered foreground (where the mask is used).
+    The mask loss is taken over the rendered foreground (where the mask is used). sample_weight (B,) or
+    None weighs each sample's pose, flow and mask terms (size_weights; None: every sample weighs 1).
     Returns (total, components): components hold detached scalars "pose", "flow", "mask" (gamma-weighted
     sums before the w_* weights), "pose_last", "flow_last", "mask_last" and "total".
     """
@@ -168,9 +182,12 @@ def sequence_loss(
     total, acc = zero, {"pose": zero, "flow": zero, "mask": zero}
     last = {}
     for k, w in enumerate(sequence_weights(n, cfg.gamma)):
-        lf = flow_loss(flows[k], flow_gt, flow_valid)
-        lp = pose_fn(poses[k], T_gt, points, diam, symmetric, cfg.pose_norm).mean() if poses else zero
-        lm = mask_loss(masks[k], target, render_mask) if masks else zero
+        lf = flow_loss(flows[k], flow_gt, flow_valid, sample_weight)
+        lp = zero
+        if poses:
+            lp = pose_fn(poses[k], T_gt, points, diam, symmetric, cfg.pose_norm)
+            lp = (lp if sample_weight is None else lp * sample_weight.to(lp.dtype)).mean()
+        lm = mask_loss(masks[k], target, render_mask, sample_weight) if masks else zero
         total = total + w * (cfg.w_pose * lp + cfg.w_flow * lf + cfg.w_mask * lm)
         for name, v in (("pose", lp), ("flow", lf), ("mask", lm)):
             acc[name] = acc[name] + w * v

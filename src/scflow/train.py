@@ -135,12 +135,17 @@ def compute_loss(
     pose_loss=False (the PnP variants: their poses come from OpenCV, without gradient) drops the pose term
     even when `out` holds poses (shape lookup + PnP runs PnP in training for its lookup centres)."""
     from scflow.geometry import gt_flow
-    from scflow.losses import sequence_loss
+    from scflow.losses import sequence_loss, size_weights
 
     flow_gt, valid = gt_flow(depth0.float(), b["K"].float(), b["T0"].float(), b["T_gt"].float(), b["visib"])
     out32 = {k: [x.float() for x in v] if isinstance(v, list) else v for k, v in out.items()}
     if not pose_loss:
         out32["poses"] = []
+    weight = None
+    if tc.small_ref_px > 0:
+        if "crop_px" not in b:
+            raise InputError("config.small_ref_px", "needs batches with 'crop_px' (data.CropDataset makes them)")
+        weight = size_weights(b["crop_px"].float(), tc.small_ref_px, tc.small_max_weight)
     loss, parts = sequence_loss(
         out32,
         T_gt=b["T_gt"].float(),
@@ -151,6 +156,7 @@ def compute_loss(
         flow_valid=valid,
         render_mask=depth0 > 0,
         cfg=tc,
+        sample_weight=weight,
     )
     return loss, {k: float(v) for k, v in parts.items() if k != "total"}
 
