@@ -9,8 +9,11 @@ both validation sets, both protocols, never a test split.
 Validation sets: the own data's `val` split (/work/data/demo_synth) and the foreign-like one
 (`benchmarks/foreign_split/make_split.py --out /work/data/foreign_val --seed 8`, its `test` split), each with two
 initial-pose draws (seeds 123 and 124, the mean reported; until session 13 the own val set had seed 123 only).
+From session 15 a second foreign-like set (seed 11, 60 images) is pooled with the first (`--sets "foreign-like
+val A+B"`, 393 targets, `OTHER_SETS`), because the first one's two draws differ by 0.03-0.05 for one candidate.
 A candidate replaces the ship only when it is ahead on all four numbers (own / foreign-like, detector / paper
-ADD(-S)-0.1d). Results merge into judge.json / judge.md beside this file (atomic writes).
+ADD(-S)-0.1d; from session 15 the foreign-like numbers are A+B's, `judge_fvab.md`, ship and candidates alike).
+Results merge into judge.json / judge.md beside this file (atomic writes).
 One thread; ~10 CPU-minutes per checkpoint.
 """
 
@@ -25,6 +28,10 @@ SETS = (
     ("own val", "/work/data/demo_synth", "val", (123, 124)),
     ("foreign-like val", "/work/data/foreign_val", "test", (123, 124)),
 )
+# Session 15: the foreign-like val set (141 instances) moves a candidate's score by 0.03-0.05 between its two
+# draws, more than the candidates differ, so a second one (make_split.py --seed 11 --images 60) is pooled with it
+# (../foreign_split/pool_splits.py --out /work/data/foreign_val_ab /work/data/foreign_val /work/data/foreign_val_b).
+OTHER_SETS = (("foreign-like val A+B", "/work/data/foreign_val_ab", "test", (123, 124)),)
 
 
 def judge(checkpoint: str, sets=SETS, cycles: int = 2) -> dict:
@@ -70,10 +77,19 @@ def report(doc: dict) -> str:
         "| foreign-like val paper |",
         "|---|---|---|---|---|---|",
     ]
+    names = [n for n in ("own val", "foreign-like val") if any(n in r["scores"] for r in doc.values())]
+    names += [n for r in doc.values() for n in r["scores"] if n not in names]
+    names = list(dict.fromkeys(names))
+    lines[-2] = (
+        "| checkpoint | polish: box gate, depth blend | "
+        + " | ".join(f"{n} {p}" for n in names for p in ("detector", "paper"))
+        + " |"
+    )
+    lines[-1] = "|---|---|" + "---|" * (2 * len(names))
     for name, r in doc.items():
         cells = [
-            f"{r['scores'][s][p]['add_0.1d']:.3f} ({r['scores'][s][p]['ar']:.3f})"
-            for s in ("own val", "foreign-like val")
+            f"{r['scores'][s][p]['add_0.1d']:.3f} ({r['scores'][s][p]['ar']:.3f})" if s in r["scores"] else "-"
+            for s in names
             for p in ("detector", "paper")
         ]
         pol = r.get("polish", {})
@@ -88,6 +104,14 @@ def report(doc: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _sets(names: str) -> tuple:
+    by_name = {s[0]: s for s in SETS + OTHER_SETS}
+    unknown = [n for n in names.split(",") if n not in by_name]
+    if unknown:
+        raise SystemExit(f"--sets: unknown {unknown}; known: {list(by_name)}")
+    return tuple(by_name[n] for n in names.split(","))
 
 
 def polish_params(base, sets: list[str]):
@@ -107,6 +131,11 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", required=True, help="a checkpoint .json, its folder, or demo")
     ap.add_argument("--name", required=True)
     ap.add_argument("--out", default=str(HERE / "judge"))
+    ap.add_argument(
+        "--sets",
+        default=",".join(n for n, *_ in SETS),
+        help="comma-separated validation sets, of: " + ", ".join(n for n, *_ in SETS + OTHER_SETS),
+    )
     ap.add_argument(
         "--polish-set",
         action="append",
@@ -130,7 +159,7 @@ def main(argv=None) -> int:
     hw = describe()
     res = {
         "checkpoint": args.checkpoint,
-        "scores": judge(args.checkpoint),
+        "scores": judge(args.checkpoint, _sets(args.sets)),
         "polish": dataclasses.asdict(POLISH_PARAMS),
         "hardware": f"{hw['cpu']}, CPU",
     }
