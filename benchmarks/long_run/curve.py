@@ -52,6 +52,8 @@ RUNS = {
     "M192e5": ("state_crop192_wideenc5/val.csv", "M192e4", 3000, "M192e5: 5th anneal", 192),
     "M192e6": ("state_crop192_wideenc6/val.csv", "M192e5", 3000, "M192e6: 6th anneal, 2,500 more images", 192),
     "M192e7": ("state_crop192_wideenc7/val.csv", "M192e6", 3000, "M192e7: 7th anneal, 2,500 more images", 192),
+    "M192e7s": ("state_crop192_wideenc7s/val.csv", "M192e6", 3000, "M192e7s: M192e7 + small-object loss weight", 192),
+    "M192e8": ("state_crop192_wideenc8/val.csv", "M192e7", 3000, "M192e8: 8th anneal, 2,500 more images", 192),
 }
 
 
