@@ -64,6 +64,7 @@ def judge(checkpoint: str, sets=SETS, cycles: int = 2) -> dict:
 
 
 def report(doc: dict) -> str:
+    names = list(dict.fromkeys(n for r in doc.values() for n in r["scores"]))  # the sets judged, in order
     lines = [
         "# Candidates judged as the ship is chosen (`judge.py`): 2 cycles + polish, validation sets only",
         "",
@@ -73,19 +74,11 @@ def report(doc: dict) -> str:
         "`small_keep` depth only its depth; shipped 60 px since session 13, rows without it were judged before).",
         "Depth blend: the polish's `depth_blend`, the network's share of each polished instance's final depth.",
         "",
-        "| checkpoint | polish: box gate, depth blend | own val detector | own val paper | foreign-like val detector "
-        "| foreign-like val paper |",
-        "|---|---|---|---|---|---|",
-    ]
-    names = [n for n in ("own val", "foreign-like val") if any(n in r["scores"] for r in doc.values())]
-    names += [n for r in doc.values() for n in r["scores"] if n not in names]
-    names = list(dict.fromkeys(names))
-    lines[-2] = (
         "| checkpoint | polish: box gate, depth blend | "
         + " | ".join(f"{n} {p}" for n in names for p in ("detector", "paper"))
-        + " |"
-    )
-    lines[-1] = "|---|---|" + "---|" * (2 * len(names))
+        + " |",
+        "|---|---|" + "---|" * (2 * len(names)),
+    ]
     for name, r in doc.items():
         cells = [
             f"{r['scores'][s][p]['add_0.1d']:.3f} ({r['scores'][s][p]['ar']:.3f})" if s in r["scores"] else "-"
