@@ -355,3 +355,16 @@ def test_add_pose_noise_exact_magnitudes():
         atol=1e-9,
     )
     assert torch.allclose((P[:, :3, 3] - T[:, :3, 3]).norm(dim=-1), torch.full((20,), 30.0, dtype=torch.float64))
+
+
+def test_flow_norm_closed_form_and_gradient():
+    flow = torch.zeros(2, 2, 3, 4, dtype=torch.float64)
+    flow[0, 0, 1, 2], flow[0, 1, 1, 2] = 3.0, -4.0  # a 3-4-5 triangle
+    flow[1, 0, 0, 0] = -1e-3
+    n = G.flow_norm(flow)
+    assert n.shape == (2, 3, 4)
+    assert n[0, 1, 2].item() == 5.0 and n[1, 0, 0].item() == pytest.approx(1e-3)
+    assert n.sum().item() == pytest.approx(5.0 + 1e-3)
+    x = torch.randn(3, 2, 5, 6, dtype=torch.float64, requires_grad=True)
+    torch.testing.assert_close(G.flow_norm(x), torch.linalg.vector_norm(x, dim=1))
+    assert torch.autograd.gradcheck(G.flow_norm, (x,))

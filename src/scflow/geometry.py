@@ -268,6 +268,13 @@ def pose_induced_flow(X: Tensor, valid: Tensor, K: Tensor, T1: Tensor) -> Tensor
     return flow.permute(0, 3, 1, 2)
 
 
+def flow_norm(flow: Tensor) -> Tensor:
+    """flow (B,2,H,W) -> |flow| (B,H,W). hypot of the two channels: torch's vector_norm over a size-2 dim 1
+    of a contiguous NCHW tensor is ~70x slower on CPU (16x2x192x192: 97 ms against 1.4 ms). For metrics and
+    masks: its gradient at a zero flow is NaN (the losses are L1)."""
+    return torch.hypot(flow[:, 0], flow[:, 1])
+
+
 def flow_between_poses(depth0: Tensor, K: Tensor, T0: Tensor, T1: Tensor) -> tuple[Tensor, Tensor]:
     """depth0 (B,H,W) rendered at T0 -> (flow (B,2,H,W) to T1, valid (B,H,W) bool).
 
@@ -306,7 +313,7 @@ def gt_flow(
     vis = torch.nn.functional.grid_sample(
         visib_mask.to(depth0.dtype)[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False
     )[:, 0]
-    mag = torch.linalg.vector_norm(flow, dim=1)
+    mag = flow_norm(flow)
     valid = valid & (vis >= visib_thresh) & (mag <= max_flow)
     flow = torch.where(valid[:, None], flow, torch.zeros_like(flow))
     return flow, valid

@@ -60,8 +60,10 @@ def sequence_flow_loss(
 
 def epe(flow: torch.Tensor, flow_gt: torch.Tensor, valid: torch.Tensor) -> tuple[float, int]:
     """(sum of end-point errors over valid pixels, their count): flows (B,2,S,S), valid (B,S,S)."""
+    from scflow.geometry import flow_norm
+
     v = valid.float()
-    return float(((flow.float() - flow_gt).norm(dim=1) * v).sum()), int(v.sum())
+    return float((flow_norm(flow.float() - flow_gt) * v).sum()), int(v.sum())
 
 
 @torch.no_grad()

@@ -92,7 +92,7 @@ def flow_confidence(
     confidence = mean visibility over the rendered object * exp(-r / tau_px), where r is the visibility-
     weighted mean distance between the network flow and the flow the final pose induces: a pose that
     explains the predicted matches, on a mostly visible object, scores high."""
-    from scflow.geometry import flow_between_poses
+    from scflow.geometry import flow_between_poses, flow_norm
 
     fg = depth0 > 0
     n_fg = fg.flatten(1).sum(1).clamp_min(1)
@@ -101,7 +101,7 @@ def flow_confidence(
     else:
         vis = mask[:, 0].float().clamp(0, 1) * fg
     induced, _ = flow_between_poses(depth0.float(), K.float(), T0.float(), T.float())
-    resid = (flow.float() - induced).norm(dim=1)
+    resid = flow_norm(flow.float() - induced)
     w = vis.flatten(1)
     r = (resid.flatten(1) * w).sum(1) / w.sum(1).clamp_min(1e-6)
     conf = w.sum(1) / n_fg * torch.exp(-r / tau_px)

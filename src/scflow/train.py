@@ -168,7 +168,7 @@ def evaluate(model, batches: list[dict], renderer, objects, mcfg, device) -> dic
     from contextlib import nullcontext
 
     from scflow.data import points_error
-    from scflow.geometry import gt_flow
+    from scflow.geometry import flow_norm, gt_flow
 
     was = model.training
     model.eval()
@@ -181,8 +181,8 @@ def evaluate(model, batches: list[dict], renderer, objects, mcfg, device) -> dic
         flow, valid = gt_flow(depth0.float(), b["K"].float(), b["T0"].float(), b["T_gt"].float(), b["visib"])
         v = valid.float()
         n = v.sum().clamp_min(1.0)
-        f0.append(float((flow.norm(dim=1) * v).sum() / n))
-        f1.append(float(((out["flows"][-1].float() - flow).norm(dim=1) * v).sum() / n))
+        f0.append(float((flow_norm(flow) * v).sum() / n))
+        f1.append(float((flow_norm(out["flows"][-1].float() - flow) * v).sum() / n))
     model.train(was)
     return {
         "add0_mm": float(torch.cat(e0).mean()),

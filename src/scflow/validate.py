@@ -66,7 +66,7 @@ class HeldOut:
     @torch.no_grad()
     def evaluate(self, model, renderer, objects, mcfg, device) -> dict[str, float]:
         """{<protocol>_add01, <protocol>_add_mm, <protocol>_epe_px, and the *0 initial-pose twins}."""
-        from scflow.geometry import gt_flow
+        from scflow.geometry import flow_norm, gt_flow
         from scflow.train import forward_batch
 
         was = model.training
@@ -88,9 +88,9 @@ class HeldOut:
                     v = valid.float()
                     n = v.flatten(1).sum(1)
                     has = n > 0
-                    f0.append((flow.norm(dim=1) * v).flatten(1).sum(1)[has] / n[has])
+                    f0.append((flow_norm(flow) * v).flatten(1).sum(1)[has] / n[has])
                     if out["flows"]:
-                        err = (out["flows"][-1].float() - flow).norm(dim=1) * v
+                        err = flow_norm(out["flows"][-1].float() - flow) * v
                         f1.append(err.flatten(1).sum(1)[has] / n[has])
                 e0, e1, d = torch.cat(e0), torch.cat(e1), torch.cat(d)
                 res[f"{name}_add01_0"] = float((e0 < 0.1 * d).float().mean())
