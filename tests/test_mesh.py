@@ -306,6 +306,7 @@ def test_vertex_only_reader_never_parses_the_faces(tmp_path, fmt, monkeypatch):
     """A 10k-vertex / 20k-face file: only the vertex element goes through the element parsers, and a face
     element that is garbage (cut short, or not numbers) does not matter, where load_mesh refuses it."""
     import scflow.mesh as mesh_mod
+    import scflow.ply as ply_mod
 
     v, f = _sphere(n_sub=5)  # 10,242 vertices, 20,480 faces
     p = tmp_path / "big.ply"
@@ -319,7 +320,7 @@ def test_vertex_only_reader_never_parses_the_faces(tmp_path, fmt, monkeypatch):
     with pytest.raises(MeshError, match="big.ply"):
         load_mesh(p)
     seen = []
-    real_bin, real_ascii = mesh_mod._ply_binary_element, mesh_mod._ply_ascii_element
+    real_bin, real_ascii = ply_mod._ply_binary_element, ply_mod._ply_ascii_element
 
     def spy_bin(buf, pos, count, props, endian, where, name):
         seen.append(name)
@@ -330,8 +331,8 @@ def test_vertex_only_reader_never_parses_the_faces(tmp_path, fmt, monkeypatch):
         assert len(lines) == len(v)  # the face lines were not even split off the text
         return real_ascii(lines, start, count, props, where, name, **kw)
 
-    monkeypatch.setattr(mesh_mod, "_ply_binary_element", spy_bin)
-    monkeypatch.setattr(mesh_mod, "_ply_ascii_element", spy_ascii)
+    monkeypatch.setattr(ply_mod, "_ply_binary_element", spy_bin)
+    monkeypatch.setattr(ply_mod, "_ply_ascii_element", spy_ascii)
     got = mesh_mod.load_ply_vertices(p)
     assert seen == ["vertex"]
     np.testing.assert_array_equal(got, v.astype(np.float64))

@@ -157,7 +157,7 @@ def _configs(opts: PretrainOptions, doc: dict | None):
     """(ModelConfig with lookup=free, pose=pnp; TrainConfig; data settings) of a new run, or the
     checkpoint's on resume, where explicit values that would change the run are refused."""
     from scflow.config import TrainConfig, config_from_dict, get_preset
-    from scflow.train import _as_json
+    from scflow.train_run import _as_json
 
     if doc is None:
         mcfg, tc = get_preset(opts.config, lookup="free", pose="pnp")
@@ -233,7 +233,7 @@ def pretrain(opts: PretrainOptions) -> PretrainResult:
     from scflow.data import make_loader
     from scflow.model.scflow import SCFlow
     from scflow.runtime import as_interrupt, cpu_seconds, resolve_device
-    from scflow.train import one_cycle, step_seed
+    from scflow.train_run import one_cycle, step_seed
 
     _check_options(opts)
     device = resolve_device(opts.device)
