@@ -10,9 +10,13 @@ F=benchmarks/foreign_split; P=$F/pooled
 [ -d "$A/test" ] || $PY $F/make_split.py --out "$A" --images 30 --seed 7
 [ -d "$B/test" ] || $PY $F/make_split.py --out "$B" --images 60 --seed 9
 $PY $F/pool_splits.py --out "$AB" "$A" "$B"
-$PY benchmarks/baselines/dis_pnp.py evaluate --data "$AB" --split test --variants robust --work $P/_work_baseline \
-    --out $P/_baseline --note "foreign A+B pooled (seeds 7 and 9)"
-mv $P/_baseline/results.json $P/baseline_results.json; mv $P/_baseline/results.md $P/baseline_results.md
+# The baseline does not change with the refiner: run once (its CSVs and committed results kept; FORCE_BASELINE=1 redoes it).
+if [ -n "${FORCE_BASELINE:-}" ] || [ ! -f $P/baseline_results.json ] || [ ! -f $P/_work_baseline/detector_robust_refined.csv ] \
+    || [ ! -f $P/_work_baseline/paper_robust_refined.csv ]; then
+  $PY benchmarks/baselines/dis_pnp.py evaluate --data "$AB" --split test --variants robust --work $P/_work_baseline \
+      --out $P/_baseline --note "foreign A+B pooled (seeds 7 and 9)"
+  mv $P/_baseline/results.json $P/baseline_results.json; mv $P/_baseline/results.md $P/baseline_results.md
+fi
 $PY benchmarks/demo_refiner/evaluate.py --checkpoint demo --cycles 2 --data "$AB" --split test \
     --baseline $P/baseline_results.json --out $P --name refiner_results --metrics /dev/null
 rm -f $P/confidence.json
