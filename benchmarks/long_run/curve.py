@@ -54,6 +54,7 @@ RUNS = {
     "M192e7": ("state_crop192_wideenc7/val.csv", "M192e6", 3000, "M192e7: 7th anneal, 2,500 more images", 192),
     "M192e7s": ("state_crop192_wideenc7s/val.csv", "M192e6", 3000, "M192e7s: M192e7 + small-object loss weight", 192),
     "M192e8": ("state_crop192_wideenc8/val.csv", "M192e7", 3000, "M192e8: 8th anneal, 2,500 more images", 192),
+    "M192e9": ("state_crop192_wideenc9/val.csv", "M192e8", 3000, "M192e9: 9th anneal, 2,500 more images", 192),
 }
 
 
