@@ -74,6 +74,12 @@ def report(doc: dict) -> str:
         "`small_keep` depth only its depth; shipped 60 px since session 13, rows without it were judged before).",
         "Depth blend: the polish's `depth_blend`, the network's share of each polished instance's final depth.",
         "",
+        "Machines: the same checkpoint judges up to 0.013 apart on two CPUs (session 17: the ship 0.790 on an AVX-512",
+        "EPYC against 0.803 on the AVX2 one of sessions 4-16, same software; the network alone repeats the training's",
+        "validation there to the third decimal, so presumably OpenCV's CPU-dispatched AVX-512 code in the polish),",
+        "while one machine repeats itself exactly: compare a candidate with the ship judged on the same machine (the",
+        "`hardware` of each row, below).",
+        "",
         "| checkpoint | polish: box gate, depth blend | "
         + " | ".join(f"{n} {p}" for n in names for p in ("detector", "paper"))
         + " |",
@@ -141,7 +147,7 @@ def main(argv=None) -> int:
     import torch
 
     import scflow.polish
-    from scflow.hardware import describe
+    from scflow.hardware import cpu_flags, describe
     from scflow.io_utils import merge_results
 
     scflow.polish.POLISH_PARAMS = polish_params(scflow.polish.POLISH_PARAMS, args.polish_set)
@@ -154,7 +160,7 @@ def main(argv=None) -> int:
         "checkpoint": args.checkpoint,
         "scores": judge(args.checkpoint, _sets(args.sets)),
         "polish": dataclasses.asdict(POLISH_PARAMS),
-        "hardware": f"{hw['cpu']}, CPU",
+        "hardware": f"{hw['cpu']} ({'AVX-512' if 'avx512f' in cpu_flags() else 'AVX2'}), CPU",
     }
     print(merge_results(args.out, args.name, res, report))
     return 0
