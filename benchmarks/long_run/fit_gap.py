@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import time
 from pathlib import Path
 
@@ -38,11 +36,10 @@ def score(checkpoint: str, sets: list[tuple[str, str, str]], n: int = 256) -> di
     from scflow.validate import HeldOut
 
     torch.set_num_threads(1)
-    model, mcfg, _ = ckpt.load_checkpoint(checkpoint, "cpu")
-    _, doc = ckpt.read_checkpoint_json(checkpoint)
+    model, mcfg, meta = ckpt.load_checkpoint(checkpoint, "cpu")
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    tc = TrainConfig(**{k: v for k, v in doc["train_config"].items() if k in fields})
-    ids = [int(i) for i in doc["object_ids"]]
+    tc = TrainConfig(**{k: v for k, v in meta.train_config.items() if k in fields})
+    ids = [int(i) for i in meta.object_ids]
     objects, meshes = build_objects([BopDataset(sets[0][1])], ids, n_points=tc.n_points)
     renderer = renderer_for(objects, meshes, "gl")
     out = {}
@@ -60,11 +57,10 @@ def score(checkpoint: str, sets: list[tuple[str, str, str]], n: int = 256) -> di
     return out
 
 
-def write(results: dict, stem: Path) -> None:
+def report(results: dict) -> str:
     from scflow.hardware import describe
 
     hw = describe()
-
     lines = [
         "# Fit gap: the training's validation on held-out and on training images",
         "",
@@ -84,11 +80,7 @@ def write(results: dict, stem: Path) -> None:
                 f"| {name} | {label} | {r['detector_add01']:.3f} | {r['paper_add01']:.3f} | "
                 f"{r['detector_add_mm']:.2f} | {r['detector_epe_px']:.2f} |"
             )
-    for suffix, text in ((".json", json.dumps(results, indent=2) + "\n"), (".md", "\n".join(lines) + "\n")):
-        path = stem.with_suffix(suffix)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
@@ -104,10 +96,9 @@ def main() -> None:
         label, _, rest = s.partition("=")
         root, _, split = rest.rpartition(":")
         sets.append((label, root, split))
-    stem = Path(a.out)
-    results = json.loads(stem.with_suffix(".json").read_text()) if stem.with_suffix(".json").is_file() else {}
-    results[a.name] = score(a.checkpoint, sets, a.n)
-    write(results, stem)
+    from scflow.io_utils import merge_results
+
+    merge_results(a.out, a.name, score(a.checkpoint, sets, a.n), report)
 
 
 if __name__ == "__main__":
