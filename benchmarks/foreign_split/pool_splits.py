@@ -48,6 +48,7 @@ def unpool(results: Path, index: int, out: Path) -> int:
     """Rows of scene `index` of a BOP19 results CSV, written to `out` as scene 0 -> number of rows."""
     lines = results.read_text().splitlines()
     keep = [lines[0]] + [",".join(["0", *ln.split(",")[1:]]) for ln in lines[1:] if ln.split(",")[0] == str(index)]
+    out.parent.mkdir(parents=True, exist_ok=True)  # a fresh checkout has no work folder yet
     out.write_text("\n".join(keep) + "\n")
     return len(keep) - 1
 
