@@ -240,21 +240,20 @@ def test_full_demo_cli(tmp_path):
     assert main(["demo", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector" and s["cycles"] == 2
-    # Detector noise: measured AR 0.580 -> 0.908, ADD(-S)-0.1d 34.6% -> 81.3% with the refiner of session 16
-    # (M192e7 best, alone 78.7%, 0.855; 2 cycles, then two polish rounds under the fitted light, occluded pixels
-    # left out, objects under 60 px kept at the network's pose); session 13's (M192e4) 79.0%, 0.889, alone 73.4%;
-    # session 12's (M192e3, ungated polish) 79.1%, 0.897,
-    # alone 69.7%; session 8's network with that polish 79.7%, 0.917, alone 67.9%; session 9's one-round polish
-    # 72.1%, 0.830; session 7's 0.786 / 64.5%; baseline 59.7%, 0.753.
-    assert s["polish"] == "dis" and s["refined"]["ar"] > s["initial"]["ar"] + 0.15
-    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.25
-    assert s["refined"]["add_0.1d"] > s["baseline"]["add_0.1d"] and s["refined"]["ar"] > s["baseline"]["ar"]
-    assert s["refined"]["add_0.1d"] >= s["network"]["add_0.1d"] + 0.01  # measured +2.6 points (session 13: +5.6)
-    # The paper's noise: measured 0.0% -> 64.6%, AR 0.215 -> 0.783 (the network alone 45.6%, 0.678; session 13's
-    # refiner 58.5%, 0.757, alone 46.2%; session 12's
-    # refiner 58.6%, 0.759, alone 41.7%; session 8's network with the ungated polish 61.1%, 0.748, alone 35.2%;
-    # baseline 12.1%, 0.290): the polish's +19.0 points (session 13: +12.3), the bar +10.
+    # Detector noise: measured AR 0.580 -> 0.918, ADD(-S)-0.1d 34.6% -> 86.1% with the refiner of session 18
+    # (M192e9 last, alone 75.2%, 0.863; 2 cycles, then two polish rounds under the fitted light, occluded pixels
+    # left out, objects under 60 px kept at the network's pose; a 2-core AMD EPYC with AVX-512); session 16's
+    # (M192e7 best) 81.3%, 0.908, alone 78.7%; session 13's (M192e4) 79.0%, 0.889, alone 73.4%; session 12's
+    # (M192e3, ungated polish) 79.1%, 0.897, alone 69.7%; session 7's 0.786 / 64.5%; baseline 59.7%, 0.749.
+    # The bars sit below the measurement by more than the 1-2 points the same checkpoint moves between CPUs.
+    assert s["polish"] == "dis" and s["refined"]["ar"] > s["initial"]["ar"] + 0.25
+    assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.40
+    assert s["refined"]["add_0.1d"] > s["baseline"]["add_0.1d"] + 0.15 and s["refined"]["ar"] > s["baseline"]["ar"]
+    assert s["refined"]["add_0.1d"] >= s["network"]["add_0.1d"] + 0.05  # measured +10.9 points (session 16: +2.6)
+    # The paper's noise: measured 0.0% -> 68.5%, AR 0.215 -> 0.819 (the network alone 51.4%, 0.696; session 16's
+    # refiner 64.6%, 0.783, alone 45.6%; session 13's 58.5%, 0.757, alone 46.2%; baseline 12.1%, 0.282): the
+    # polish's +17.1 points, the bar +10.
     p = json.loads((tmp_path / "d" / "paper_noise" / "summary.json").read_text())
     assert p["protocol"] == "paper" and p["figures"] == 0
-    assert p["refined"]["add_0.1d"] >= p["initial"]["add_0.1d"] + 0.25 and p["refined"]["ar"] > p["baseline"]["ar"]
+    assert p["refined"]["add_0.1d"] >= p["initial"]["add_0.1d"] + 0.55 and p["refined"]["ar"] > p["baseline"]["ar"]
     assert p["refined"]["add_0.1d"] >= p["network"]["add_0.1d"] + 0.10
