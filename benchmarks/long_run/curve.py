@@ -54,8 +54,12 @@ RUNS = {
     "M192e7": ("state_crop192_wideenc7/val.csv", "M192e6", 3000, "M192e7: 7th anneal, 2,500 more images", 192),
     "M192e7s": ("state_crop192_wideenc7s/val.csv", "M192e6", 3000, "M192e7s: M192e7 + small-object loss weight", 192),
     "M192e8": ("state_crop192_wideenc8/val.csv", "M192e7", 3000, "M192e8: 8th anneal, 2,500 more images", 192),
-    "M192e9": ("state_crop192_wideenc9/val.csv", "M192e8", 3000, "M192e9: 9th anneal, 2,500 more images", 192),
+    "M192e9": ("state_crop192_wideenc9/val.csv", "M192e8", 3000, "M192e9: 9th anneal (session-18 ship: 3000)", 192),
+    # A new lineage from scratch (parent "SCRATCH": its own CPU-hours from 0, drawn beside the tiny lineage's).
+    "C128": ("state_cpu128/val.csv", "SCRATCH", None, "C128: `cpu` preset from scratch, 128 px, 7 roots", 128),
+    "C192": ("state_cpu192/val.csv", "SCRATCH", None, "C192: C128 at 192 px", 192),
 }
+SCRATCH_COLOURS = {"C128": "black", "C192": "dimgrey"}
 
 
 def read(path: Path) -> list[dict]:
@@ -69,6 +73,9 @@ def offsets(rows: dict[str, list[dict]]) -> dict[str, float]:
     for name, (_, parent, step, _, _) in RUNS.items():
         if parent is None:
             out[name] = PHASE1_CPU_S + L2_AT_500_CPU_S
+            continue
+        if parent == "SCRATCH":
+            out[name] = 0.0
             continue
         prow = next(r for r in rows[parent] if int(r["step"]) == step)
         out[name] = out[parent] + prow["cpu_s"]
@@ -92,10 +99,12 @@ def main(argv=None) -> int:
     for name, rs in rows.items():
         x = [(off[name] + r["cpu_s"]) / 3600.0 for r in rs]
         lab = RUNS[name][3]
-        axes[0].plot(x, [r["detector_add01"] for r in rs], marker="o", ms=3, label=lab)
-        axes[1].plot(x, [r["paper_add01"] for r in rs], marker="o", ms=3, label=lab)
+        # the from-scratch lineages stand out from the tiny lineage's 20+ colours
+        style = dict(color=SCRATCH_COLOURS[name], lw=2.2) if name in SCRATCH_COLOURS else {}
+        axes[0].plot(x, [r["detector_add01"] for r in rs], marker="o", ms=3, label=lab, **style)
+        axes[1].plot(x, [r["paper_add01"] for r in rs], marker="o", ms=3, label=lab, **style)
         per64 = 64.0 / RUNS[name][4]  # EPE in pixels of a 64 px crop: comparable across crop sizes
-        axes[2].plot(x, [r["detector_epe_px"] * per64 for r in rs], marker="o", ms=3, label=lab)
+        axes[2].plot(x, [r["detector_epe_px"] * per64 for r in rs], marker="o", ms=3, label=lab, **style)
     first = rows["L3"][0]
     for ax, key, title in (
         (axes[0], "detector_add01_0", "detector protocol: ADD(-S)-0.1d"),
