@@ -65,10 +65,14 @@ wait
 log "synth done: $(ls "$W"/data*/train/*/rgb 2>/dev/null | grep -c png) train images"
 DATA=""; for i in $(seq 1 "$SHARDS"); do DATA="$DATA --data $W/data$i"; done
 
-# ---- train: from the shipped demo refiner's full training state. A short calibration run measures
-# steps/s on this machine, so that the OneCycle schedule fits the time box (SIGTERM still checkpoints).
-TRAIN_ARGS="--config cpu --device $DEV --init-from benchmarks/demo_refiner/resume/last --batch-size $BATCH \
-  --lr 1e-3 --set w_flow=1.0 --set w_mask=1.0 --seed 7 --workers $WORKERS --no-progress"
+# ---- train: the `cpu` preset from the CPU lineage's newest weights (C128, benchmarks/long_run/run_cpu128.sh; INIT
+# overrides) with its recipe, so the checkpoint that comes back continues that lineage on the CPU. A short
+# calibration run measures steps/s on this machine, so that the OneCycle schedule fits the time box (SIGTERM
+# still checkpoints).
+INIT=${INIT:-benchmarks/long_run/state_cpu128/last}
+TRAIN_ARGS="--config cpu --model-set crop_size=128 --device $DEV --init-from $INIT --batch-size $BATCH \
+  --lr 4e-4 --set pct_start=0.02 --set p_detector_noise=0.5 --set w_flow=1.0 --set w_mask=0.0 --set p_shading=0.5 \
+  --set p_blur=0.5 --model-set detach_mask=true --seed 7 --workers $WORKERS --no-progress"
 phase calib 90 $SC train $DATA --out "$W/calib" --steps "$CALIB_STEPS" --log-every $(( CALIB_STEPS / 2 )) $TRAIN_ARGS
 STEPS=$($PY - "$W/calib/metrics.csv" "$TRAIN_S" <<'PYEOF'
 import csv, sys
