@@ -92,6 +92,8 @@ def git_commit() -> tuple[str | None, bool | None]:
             ).stdout.strip()
             or None
         )
+        if head is None and os.environ.get("SCFLOW_COMMIT"):  # a clean snapshot has no .git (test_eval.sh)
+            return os.environ["SCFLOW_COMMIT"], False
         dirty = (
             subprocess.run(
                 ["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=60

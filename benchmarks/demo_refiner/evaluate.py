@@ -175,6 +175,7 @@ def main(argv=None) -> int:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:
         commit = ""
+    commit = commit or os.environ.get("SCFLOW_COMMIT", "")  # a clean snapshot has no .git (test_eval.sh)
     res = {
         "checkpoint": str(args.checkpoint),
         "data": str(data),

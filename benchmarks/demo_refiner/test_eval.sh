@@ -3,13 +3,18 @@
 # split and foreign split A (1, 2 and 3 cycles + polish, the network alone, the baseline), bootstrap intervals over
 # images (confidence.py, paired against the baseline and the network), the before/after panels, then foreign A+B
 # pooled (../foreign_split/pooled_eval.sh). Run it from a clean snapshot of the commit that ships the refiner
-# (`git archive <commit> | tar -x -C SNAPSHOT`), so the numbers belong to committed code. ~70 CPU-min, one thread.
+# (`git archive C | tar -x -C SNAPSHOT && echo C > SNAPSHOT/.snapshot_commit`, its .venv linked or made), so the
+# numbers belong to committed code. ~70 CPU-min, one thread.
 # Usage: benchmarks/demo_refiner/test_eval.sh STATE   (STATE: the benchmarks/long_run/ folder of the shipped run,
 #        whose metrics.csv goes in the training plot)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 STATE=${1:?usage: test_eval.sh STATE_FOLDER_UNDER_benchmarks/long_run}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+# The code that runs is this checkout's (a .venv linked from another checkout would import that one's src), and
+# results name its commit: a snapshot has no .git, so `.snapshot_commit` (written beside it) or SCFLOW_COMMIT.
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+export SCFLOW_COMMIT=${SCFLOW_COMMIT:-$(cat .snapshot_commit 2>/dev/null || git rev-parse --short HEAD 2>/dev/null || true)}
 PY=${PY:-.venv/bin/python}
 OWN=${OWN:-/work/data/demo_synth}; A=${A:-/work/data/foreign}
 D=benchmarks/demo_refiner; F=benchmarks/foreign_split; BW=benchmarks/baselines/work

@@ -4,6 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+# The code that runs is this checkout's (a .venv linked from another checkout would import that one's src), and
+# results name its commit: a snapshot has no .git, so `.snapshot_commit` (written beside it) or SCFLOW_COMMIT.
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+export SCFLOW_COMMIT=${SCFLOW_COMMIT:-$(cat .snapshot_commit 2>/dev/null || git rev-parse --short HEAD 2>/dev/null || true)}
 PY=${PY:-.venv/bin/python}; SC=${SC:-.venv/bin/scflow}
 A=${A:-/work/data/foreign}; B=${B:-/work/data/foreign_b}; AB=${AB:-/work/data/foreign_ab}
 F=benchmarks/foreign_split; P=$F/pooled
