@@ -13,7 +13,8 @@ checkpoint on each: ADD(-S)-0.1d, mean ADD(-S) and the flow end-point error.
         --name "M192e8 last (3,000)" --set "val=/work/data/demo_synth:val" \
         --set "train, root 1 (every anneal)=/work/data/demo_synth:train" \
         --set "train, root seed 10 (M192e8 only)=/work/data/demo_synth_seed10:train"
-Writes fit_gap.json / fit_gap.md beside this file (merged by --name, atomic writes). One thread.
+Writes fit_gap.json / fit_gap.md beside this file (merged by --name, atomic writes). One thread. `--n-points 200`
+scores a `cpu`-preset run (1,000 model points) on the tiny lineage's metric: the same crops, its point sample.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def score(checkpoint: str, sets: list[tuple[str, str, str]], n: int = 256) -> dict:
+def score(checkpoint: str, sets: list[tuple[str, str, str]], n: int = 256, n_points: int | None = None) -> dict:
     import torch
 
     from scflow import checkpoint as ckpt
@@ -39,6 +40,8 @@ def score(checkpoint: str, sets: list[tuple[str, str, str]], n: int = 256) -> di
     model, mcfg, meta = ckpt.load_checkpoint(checkpoint, "cpu")
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     tc = TrainConfig(**{k: v for k, v in meta.train_config.items() if k in fields})
+    if n_points:  # score with another run's model-point sample (the tiny preset 200, `cpu` 1,000), same crops
+        tc = dataclasses.replace(tc, n_points=n_points)
     ids = [int(i) for i in meta.object_ids]
     objects, meshes = build_objects([BopDataset(sets[0][1])], ids, n_points=tc.n_points)
     renderer = renderer_for(objects, meshes, "gl")
@@ -89,6 +92,7 @@ def main() -> None:
     ap.add_argument("--name", required=True)
     ap.add_argument("--set", action="append", required=True, help="LABEL=ROOT:SPLIT (repeatable)")
     ap.add_argument("--n", type=int, default=256)
+    ap.add_argument("--n-points", type=int, default=None, help="model points per object (default: the run's)")
     ap.add_argument("--out", default=str(HERE / "fit_gap"))
     a = ap.parse_args()
     sets = []
@@ -98,7 +102,7 @@ def main() -> None:
         sets.append((label, root, split))
     from scflow.io_utils import merge_results
 
-    merge_results(a.out, a.name, score(a.checkpoint, sets, a.n), report)
+    merge_results(a.out, a.name, score(a.checkpoint, sets, a.n, a.n_points), report)
 
 
 if __name__ == "__main__":
