@@ -10,12 +10,14 @@
 # validated on the same 256 held-out crops per protocol as every run here, so the curves compare by CPU-hour.
 # Its twin C192 (`NAME=C192 STATE=state_cpu192 CROP=192`): the same at 192 px crops from scratch (1.9x the CPU per
 # step), to learn by CPU-hour which crop size this network should grow at.
+# Session 19: C192 stopped at step 1,531 (behind C128 at equal CPU-hours, README); C128 runs alone on both
+# cores (THREADS=2); the 192 px step is to come as a fine-tune of C128, the tiny lineage's route.
 # Reruns resume exactly (--resume) from the committed state (state_cpu128/; save.sh /work/runs C128 state_cpu128).
 # Usage: benchmarks/long_run/run_cpu128.sh [DATA] [RUNS_DIR] [STEPS]   (data: make_data.sh)
 set -euo pipefail
 DATA=${1:-/work/data/demo_synth}; RUNS=${2:-/work/runs}; STEPS=${3:-12000}
 SC=${SCFLOW:-.venv/bin/scflow}
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+export OMP_NUM_THREADS=${THREADS:-1} MKL_NUM_THREADS=${THREADS:-1}  # session 19: C128 alone, THREADS=2
 NAME=${NAME:-C128}; STATE=${STATE:-state_cpu128}; CROP=${CROP:-128}; OUT="$RUNS/$NAME"
 HERE=$(cd "$(dirname "$0")" && pwd)
 roots=(); for r in demo_synth_more demo_synth_seed5 demo_synth_seed6 demo_synth_seed7 demo_synth_seed10 demo_synth_seed12; do
