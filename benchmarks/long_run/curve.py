@@ -57,7 +57,7 @@ RUNS = {
     "M192e9": ("state_crop192_wideenc9/val.csv", "M192e8", 3000, "M192e9: 9th anneal (session-18 ship: 3000)", 192),
     # A new lineage from scratch (parent "SCRATCH": its own CPU-hours from 0, drawn beside the tiny lineage's).
     "C128": ("state_cpu128/val.csv", "SCRATCH", None, "C128: `cpu` preset from scratch, 128 px, 7 roots", 128),
-    "C192": ("state_cpu192/val.csv", "SCRATCH", None, "C192: C128 at 192 px", 192),
+    "C192": ("state_cpu192/val.csv", "SCRATCH", None, "C192: C128 at 192 px (stopped, step 1,531)", 192),
 }
 SCRATCH_COLOURS = {"C128": "black", "C192": "dimgrey"}
 
