@@ -72,7 +72,11 @@ def report(doc: dict) -> str:
         step = "" if r.get("step") is None else f"{r['step']:,}"
         cpu = "" if r.get("cpu_h") is None else f"{r['cpu_h']:.2f}"
         lines.append(f"| {name} | {step} | {cpu} | " + " | ".join(cells) + " |")
-    lines += ["", "Checkpoints: " + "; ".join(f"{n}: `{r['checkpoint']}` ({r['hardware']})" for n, r in doc.items()), ""]
+    lines += [
+        "",
+        "Checkpoints: " + "; ".join(f"{n}: `{r['checkpoint']}` ({r['hardware']})" for n, r in doc.items()),
+        "",
+    ]
     return "\n".join(lines)
 
 
