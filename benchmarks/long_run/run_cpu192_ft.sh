@@ -5,6 +5,8 @@
 # From C128's last (INIT=... for another start), annealed over STEPS (default 3,000; peak 2e-4, 5% warm-up, then
 # linear to 0), the same recipe, data, held-out crops and 1,000-point scoring as C128; both cores (THREADS=2).
 # Reruns resume exactly from the committed state (state_cpu192f/; save.sh /work/runs C192f state_cpu192f).
+# --snapshots keeps each save as RUN/step_NNNNNNN (local, not committed) for a soup of the anneal's end (soup.py):
+# on C128 a soup of ten checkpoints over 1,000 steps moved the detector share by -0.01 to +0.05 against its last one.
 # Usage: benchmarks/long_run/run_cpu192_ft.sh [DATA] [RUNS_DIR] [STEPS]   (data: make_data.sh)
 set -euo pipefail
 DATA=${1:-/work/data/demo_synth}; RUNS=${2:-/work/runs}; STEPS=${3:-3000}
@@ -25,4 +27,4 @@ init=(); [ -f "$OUT/last.json" ] || init=(--init-from "${INIT:-$HERE/state_cpu12
     --set pct_start=0.05 --set p_detector_noise=0.5 --set w_flow=1.0 --set w_mask=0.0 --set p_shading=0.5 \
     --set p_blur=0.5 --model-set detach_mask=true --workers 0 --cache-mb ${CACHE_MB:-6144} --log-every 50 \
     --checkpoint-every 250 --renderer gl --seed 29 --val-data "$DATA" --val-split val --val-every 250 \
-    --no-progress --resume --out "$OUT" "${init[@]}" >> "$OUT.log" 2>&1
+    --snapshots --no-progress --resume --out "$OUT" "${init[@]}" >> "$OUT.log" 2>&1
