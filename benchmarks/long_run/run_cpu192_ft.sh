@@ -2,7 +2,8 @@
 # C192f (prepared in session 19, to run when C128 has finished its 12,000 steps): the `cpu` preset's step up
 # from 128 to 192 px crops the way the tiny lineage grew (64 -> 128 -> 192 px by fine-tuning, each step worth
 # +0.04-0.06 held-out), since C192 from scratch fell behind C128 at equal CPU-hours (README, session 19).
-# From C128's last (INIT=... for another start), annealed over STEPS (default 3,000; peak 2e-4, 5% warm-up, then
+# From C128's best (step 10,000: on the full validation sets its last, 12,000, scored lower on all four numbers,
+# netval.md; INIT=... for another start), annealed over STEPS (default 3,000; peak 2e-4, 5% warm-up, then
 # linear to 0), the same recipe, data, held-out crops and 1,000-point scoring as C128; both cores (THREADS=2).
 # Reruns resume exactly from the committed state (state_cpu192f/; save.sh /work/runs C192f state_cpu192f).
 # --snapshots keeps each save as RUN/step_NNNNNNN (local, not committed) for a soup of the anneal's end (soup.py):
@@ -22,7 +23,7 @@ if [ ! -f "$OUT/last.json" ] && [ -f "$HERE/$STATE/last.json" ]; then  # a new s
   mkdir -p "$OUT" && cp "$HERE/$STATE"/* "$OUT"/
 fi
 mkdir -p "$OUT"
-init=(); [ -f "$OUT/last.json" ] || init=(--init-from "${INIT:-$HERE/state_cpu128/last.json}")
+init=(); [ -f "$OUT/last.json" ] || init=(--init-from "${INIT:-$HERE/state_cpu128/best.json}")
 "$SC" train --data "$DATA" "${roots[@]}" --config cpu --model-set crop_size=192 --steps "$STEPS" --batch-size 16 --lr 2e-4 \
     --set pct_start=0.05 --set p_detector_noise=0.5 --set w_flow=1.0 --set w_mask=0.0 --set p_shading=0.5 \
     --set p_blur=0.5 --model-set detach_mask=true --workers 0 --cache-mb ${CACHE_MB:-6144} --log-every 50 \
