@@ -4,7 +4,7 @@
 # images (confidence.py, paired against the baseline and the network), the before/after panels, then foreign A+B
 # pooled (../foreign_split/pooled_eval.sh). Run it from a clean snapshot of the commit that ships the refiner
 # (`git archive C | tar -x -C SNAPSHOT && echo C > SNAPSHOT/.snapshot_commit`, its .venv linked or made), so the
-# numbers belong to committed code. ~70 CPU-min, one thread.
+# numbers belong to committed code. ~70 CPU-min, one thread (JOBS=2: two processes).
 # Usage: benchmarks/demo_refiner/test_eval.sh STATE   (STATE: the benchmarks/long_run/ folder of the shipped run,
 #        whose metrics.csv goes in the training plot)
 set -euo pipefail
@@ -33,10 +33,23 @@ baseline_csvs() { # DATA WORK NOTE
 }
 baseline_csvs "$OWN" $BW "own test split"
 baseline_csvs "$A" $F/_work_baseline "foreign split A"
-$PY $D/evaluate.py --checkpoint demo --cycles 1,2,3 --data "$OWN" --split test \
-    --metrics benchmarks/long_run/$STATE/metrics.csv --out $D
-$PY $D/evaluate.py --checkpoint demo --cycles 1,2,3 --data "$A" --baseline $F/baseline_results.json --out $F \
-    --name refiner_results --metrics /dev/null
+# The own split, and foreign A then A+B pooled, are independent: JOBS=2 runs them as two one-thread processes
+# (~40 wall-minutes on 2 cores instead of ~70); the intervals and panels below need both.
+own_eval() {
+  $PY $D/evaluate.py --checkpoint demo --cycles 1,2,3 --data "$OWN" --split test \
+      --metrics benchmarks/long_run/$STATE/metrics.csv --out $D
+}
+foreign_eval() {
+  $PY $D/evaluate.py --checkpoint demo --cycles 1,2,3 --data "$A" --baseline $F/baseline_results.json --out $F \
+      --name refiner_results --metrics /dev/null
+  $F/pooled_eval.sh
+}
+if [ "${JOBS:-1}" = 2 ]; then
+  own_eval & p1=$!; foreign_eval & p2=$!
+  wait $p1; wait $p2
+else
+  own_eval; foreign_eval
+fi
 rm -f $D/confidence.json
 conf() { # DATA RESULTS AGAINST NAME
   $PY $D/confidence.py --data "$1" --results "$2" --against "$3" --name "$4"
@@ -53,5 +66,4 @@ $PY $D/panels.py --data "$OWN" --split test --init $D/_work_detector_c2/init.csv
     --refined $D/_work_detector_c2/refined.csv --out $D/panels.png
 $PY $D/panels.py --data "$A" --split test --init $F/_work_detector_c2/init.csv \
     --refined $F/_work_detector_c2/refined.csv --out $F/panels.png
-$F/pooled_eval.sh
 echo "test_eval done: $D/results.md, $F/refiner_results.md, $F/pooled/, $D/confidence.md"
