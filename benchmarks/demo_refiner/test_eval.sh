@@ -23,7 +23,7 @@ D=benchmarks/demo_refiner; F=benchmarks/foreign_split; BW=benchmarks/baselines/w
 # committed results left as they are (written to a scratch folder).
 if [ -n "${BASELINE_FROM:-}" ]; then
   for w in $BW $F/_work_baseline $F/pooled/_work_baseline; do
-    if [ -d "$BASELINE_FROM/$w" ]; then mkdir -p "$w" && cp "$BASELINE_FROM/$w"/* "$w"/; fi
+    if [ -d "$BASELINE_FROM/$w" ]; then mkdir -p "$w" && cp -r "$BASELINE_FROM/$w"/* "$w"/; fi
   done
 fi
 baseline_csvs() { # DATA WORK NOTE
