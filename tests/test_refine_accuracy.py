@@ -3,7 +3,7 @@
 Every other Refiner / CLI test runs a random network on noise images, so a refiner that crops, scales or
 calibrates its input wrongly keeps them green. These tests refine the shipped held-out demo split
 (`scflow.assets.demo_dataset_dir()`, split "test", 20 images, 80 instances; the checkpoint was trained on
-other synthetic images of the same objects) with the shipped class-agnostic tiny checkpoint,
+other synthetic images of the same objects) with the shipped class-agnostic checkpoint (the `cpu` preset at 192 px),
 `Refiner.from_checkpoint("demo")`, through the public API (`refine_estimates`, as `scflow demo` does, and
 `Refiner.refine`).
 """
@@ -16,7 +16,7 @@ import torch
 
 PROTOCOL = "paper"  # initial poses: GT + Euler N(0, 15 deg) each, x/y N(0, 15 mm), z N(0, 50 mm)
 SEEDS = (0, 1)  # two fixed draws of the noise: 160 instances
-CYCLES = 2  # x 3 iterations (the shipped checkpoint's recommended cycles and its iterations)
+CYCLES = 2  # x 8 iterations (the shipped checkpoint's recommended cycles and its iterations)
 MAX_MEDIAN_RATIO = 0.7  # refined / initial median ADD(-S)/d: measured 0.393 (session 11), broken >= 1.04
 
 
@@ -31,7 +31,7 @@ def demo():
     # polish="none": these tests are about the network and its inputs; the polish (scflow.polish) could hide a
     # broken crop or K by fixing the pose after it (tests/test_polish.py tests the polish).
     ref = Refiner.from_checkpoint("demo", meshes=demo_models_dir(), device="cpu", cycles=CYCLES, polish="none")
-    assert ref.class_agnostic and ref.cfg.name == "tiny"
+    assert ref.class_agnostic and ref.cfg.name == "cpu"
     return ref, ds.split("test"), ds.models_info
 
 

@@ -669,16 +669,9 @@ def test_init_from_resolves_the_shipped_demo_name_like_refine(tmp_path, monkeypa
 
     monkeypatch.chdir(tmp_path)
     demo, demo_cfg, _ = load_model_for_inference("demo")
-    # the shipped one is 192 px with a wider encoder and pose head (the README's fine-tune command sets the same)
-    mcfg, _ = get_preset(
-        "tiny",
-        object_ids=(1,),
-        crop_size=demo_cfg.crop_size,
-        pose_conv_dim=demo_cfg.pose_conv_dim,
-        pose_fc_dims=demo_cfg.pose_fc_dims,
-        enc_widths=demo_cfg.enc_widths,
-        context_widths=demo_cfg.context_widths,
-    )
+    # the shipped one is the `cpu` preset at 192 px crops (the README's fine-tune command sets the same)
+    assert (demo_cfg.name, demo_cfg.crop_size) == ("cpu", 192)
+    mcfg, _ = get_preset("cpu", object_ids=(1,), crop_size=192)
     torch.manual_seed(0)
     model = SCFlow(mcfg)
     init_weights_from(model, "demo", mcfg)
