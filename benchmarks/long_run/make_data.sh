@@ -16,7 +16,7 @@ root() {  # ROOT SEED: a 2,500-image training root
 HERE=$(cd "$(dirname "$0")" && pwd)
 ( DATA_ONLY=1 "$HERE/run.sh"; root $D/demo_synth_more 4; root $D/demo_synth_seed5 5; root $D/demo_synth_seed6 6 ) &
 a=$!
-( root $D/demo_synth_seed7 7; root $D/demo_synth_seed10 10; root $D/demo_synth_seed12 12
+( root $D/demo_synth_seed7 7; root $D/demo_synth_seed10 10; root $D/demo_synth_seed12 12; root $D/demo_synth_seed13 13
   [ -d $D/foreign_val/test ] || $PY benchmarks/foreign_split/make_split.py --out $D/foreign_val --seed 8 --images 30
   [ -d $D/foreign_val_b/test ] || $PY benchmarks/foreign_split/make_split.py --out $D/foreign_val_b --seed 11 --images 60
   [ -d $D/foreign_val_ab/test ] || $PY benchmarks/foreign_split/pool_splits.py --out $D/foreign_val_ab \
