@@ -58,9 +58,10 @@ RUNS = {
     # A new lineage from scratch (parent "SCRATCH": its own CPU-hours from 0, drawn beside the tiny lineage's).
     "C128": ("state_cpu128/val.csv", "SCRATCH", None, "C128: `cpu` preset from scratch, 128 px, 7 roots", 128),
     "C192": ("state_cpu192/val.csv", "SCRATCH", None, "C192: C128 at 192 px (stopped, step 1,531)", 192),
-    "C192f": ("state_cpu192f/val.csv", "C128", 10000, "C192f: C128's best (10,000) fine-tuned at 192 px", 192),
+    "C192f": ("state_cpu192f/val.csv", "C128", 10000, "C192f: C128's best at 192 px (session-22 ship: 3000)", 192),
+    "C192g": ("state_cpu192g/val.csv", "C192f", 3000, "C192g: C192f's 2nd anneal, 2,500 more images", 192),
 }
-SCRATCH_COLOURS = {"C128": "black", "C192": "dimgrey", "C192f": "crimson"}
+SCRATCH_COLOURS = {"C128": "black", "C192": "dimgrey", "C192f": "crimson", "C192g": "darkorange"}
 
 
 def read(path: Path) -> list[dict]:
