@@ -62,7 +62,7 @@ def demo_errors(demo):
     meshes = load_models(demo_models_dir(), sorted({g.obj_id for g in gt}))
     before, after = [], []
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the tiny model gains nothing from more; the numbers below are at one thread
+    torch.set_num_threads(1)  # the numbers below were measured at one thread
     try:
         for seed in SEEDS:
             init = perturbed_initial_poses(split, PROTOCOL, seed, info)  # scene / image / GT order, as gt
