@@ -240,22 +240,23 @@ def test_full_demo_cli(tmp_path):
     assert main(["demo", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert s["images"] == 20 and s["figures"] == 20 and s["protocol"] == "detector" and s["cycles"] == 2
-    # Detector noise: measured AR 0.580 -> 0.928, ADD(-S)-0.1d 34.6% -> 83.9% with the refiner of session 22
-    # (C192f last, the `cpu` preset at 192 px; alone 82.4%, 0.901; 2 cycles, then two polish rounds under the
+    # Detector noise: measured AR 0.580 -> 0.933, ADD(-S)-0.1d 34.6% -> 88.0% with the refiner of session 23
+    # (C192g last, the `cpu` preset at 192 px; alone 83.7%, 0.899; 2 cycles, then two polish rounds under the
     # fitted light, occluded pixels left out, objects under 60 px kept at the network's pose; a 2-core AMD EPYC
-    # with AVX-512); session 18's (M192e9 last, tiny lineage) 86.1%, 0.918, alone 75.2%; session 16's (M192e7
-    # best) 81.3%, 0.908, alone 78.7%; session 13's (M192e4) 79.0%, 0.889, alone 73.4%; session 7's 0.786 / 64.5%;
-    # baseline 59.7%, 0.749. On these 80 instances the larger network leaves the polish little to add (+1.5 points,
-    # +0.027 AR; session 18: +10.9): the bars ask that it does not lose. The bars sit below the measurement by more
-    # than the 1-2 points the same checkpoint moves between CPUs.
+    # with AVX-512); session 22's (C192f last) 83.9%, 0.928, alone 82.4%; session 18's (M192e9 last, tiny
+    # lineage) 86.1%, 0.918, alone 75.2%; session 16's (M192e7 best) 81.3%, 0.908, alone 78.7%; session 13's
+    # (M192e4) 79.0%, 0.889, alone 73.4%; session 7's 0.786 / 64.5%; baseline 59.7%, 0.749. On these 80
+    # instances the larger network leaves the polish little to add (+4.3 points, +0.034 AR; session 22: +1.5;
+    # session 18: +10.9): the bars ask that it does not lose. The bars sit below the measurement by more than
+    # the 1-2 points the same checkpoint moves between CPUs.
     assert s["polish"] == "dis" and s["refined"]["ar"] > s["initial"]["ar"] + 0.25
     assert s["refined"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.40
     assert s["refined"]["add_0.1d"] > s["baseline"]["add_0.1d"] + 0.15 and s["refined"]["ar"] > s["baseline"]["ar"]
-    assert s["network"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.40  # the network alone: measured +47.8 points
+    assert s["network"]["add_0.1d"] >= s["initial"]["add_0.1d"] + 0.40  # the network alone: measured +49.1 points
     assert s["refined"]["add_0.1d"] >= s["network"]["add_0.1d"] - 0.02 and s["refined"]["ar"] > s["network"]["ar"]
-    # The paper's noise: measured 0.0% -> 74.0%, AR 0.215 -> 0.833 (the network alone 67.3%, 0.770; session 18's
-    # refiner 68.5%, 0.819, alone 51.4%; session 13's 58.5%, 0.757, alone 46.2%; baseline 12.1%, 0.282): the
-    # polish's +6.7 points, the bar +3.
+    # The paper's noise: measured 0.0% -> 78.7%, AR 0.215 -> 0.867 (the network alone 69.1%, 0.792; session 22's
+    # 74.0%, 0.833, alone 67.3%; session 18's refiner 68.5%, 0.819, alone 51.4%; session 13's 58.5%, 0.757,
+    # alone 46.2%; baseline 12.1%, 0.282): the polish's +9.6 points (session 22: +6.7), the bar +3.
     p = json.loads((tmp_path / "d" / "paper_noise" / "summary.json").read_text())
     assert p["protocol"] == "paper" and p["figures"] == 0
     assert p["refined"]["add_0.1d"] >= p["initial"]["add_0.1d"] + 0.55 and p["refined"]["ar"] > p["baseline"]["ar"]

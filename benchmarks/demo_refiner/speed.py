@@ -24,13 +24,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from evaluate import hardware  # noqa: E402
 
 
-def run_demo(out: Path, polish: str, threads: str, checkpoint: str) -> dict:
+def run_demo(out: Path, polish: str, threads: str, checkpoint: str, cycles: int) -> dict:
     cmd = [sys.executable, "-m", "scflow", "demo", "--init-noise", "detector", "--no-figures", "--no-progress"]
-    cmd += ["--threads", threads, "--polish", polish, "--checkpoint", checkpoint, "--out", str(out)]
+    cmd += ["--threads", threads, "--polish", polish, "--cycles", str(cycles), "--checkpoint", checkpoint]
+    cmd += ["--out", str(out)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     s = json.loads((out / "summary.json").read_text())
     return {
         "polish": polish,
+        "cycles": cycles,
         "ms_per_object": s["ms_per_object"],
         "baseline_ms_per_object": s["baseline"]["ms_per_object"],
         "ratio": s["baseline"]["ms_per_object"] / s["ms_per_object"],
@@ -55,7 +57,8 @@ def write_md(path: Path, doc: dict) -> None:
         "# Shipped refiner vs the learning-free baseline: time per object (`scflow demo`)",
         "",
         f"Machine: {hw.get('cpu', '?')} ({hw.get('cpu_count', '?')} cores), GPU: none used (device cpu), torch "
-        f"{hw.get('torch', '?')}; `--threads {doc['threads']}`; {doc['runs']} fresh processes per mode, alternating; "
+        f"{hw.get('torch', '?')}; `--threads {doc['threads']} --cycles {doc['cycles']}`; "
+        f"{doc['runs']} fresh processes per mode, alternating; "
         f"load average before / after {doc['load_before']} / {doc['load_after']}. "
         "Ratio = baseline ms / refiner ms in the same process (above 1: the refiner is faster).",
         "",
@@ -81,6 +84,9 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", default="1")
     ap.add_argument("--checkpoint", default="demo")
+    # Explicit, because a training checkpoint recommends no cycles and `scflow demo` then runs 1: session 22
+    # timed its candidate that way and reported the 2-cycle ship at about half its real network time.
+    ap.add_argument("--cycles", type=int, default=2, help="refinement cycles (the shipped default: 2)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/demo_refiner/speed"))
     a = ap.parse_args(argv)
     load_before = [round(x, 2) for x in os.getloadavg()]
@@ -88,12 +94,13 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(a.runs):
             for polish in ("dis", "none"):
-                rows.append(run_demo(Path(tmp) / f"{polish}_{r}", polish, a.threads, a.checkpoint))
+                rows.append(run_demo(Path(tmp) / f"{polish}_{r}", polish, a.threads, a.checkpoint, a.cycles))
                 print(polish, r, f"{rows[-1]['ms_per_object']:.1f} ms vs {rows[-1]['baseline_ms_per_object']:.1f}")
     doc = {
         "command": "python benchmarks/demo_refiner/speed.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "hardware": {k: v for k, v in hardware().items() if k != "threads"},  # this process's, not the runs'
         "threads": a.threads,
+        "cycles": a.cycles,
         "runs": a.runs,
         "load_before": load_before,
         "load_after": [round(x, 2) for x in os.getloadavg()],
