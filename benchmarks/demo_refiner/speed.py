@@ -24,15 +24,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from evaluate import hardware  # noqa: E402
 
 
-def run_demo(out: Path, polish: str, threads: str, checkpoint: str, cycles: int) -> dict:
+def run_demo(out: Path, polish: str, threads: str, checkpoint: str, cycles: int | None) -> dict:
     cmd = [sys.executable, "-m", "scflow", "demo", "--init-noise", "detector", "--no-figures", "--no-progress"]
-    cmd += ["--threads", threads, "--polish", polish, "--cycles", str(cycles), "--checkpoint", checkpoint]
-    cmd += ["--out", str(out)]
+    cmd += ["--threads", threads, "--polish", polish, "--checkpoint", checkpoint, "--out", str(out)]
+    cmd += [] if cycles is None else ["--cycles", str(cycles)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     s = json.loads((out / "summary.json").read_text())
     return {
         "polish": polish,
-        "cycles": cycles,
+        "cycles": s["cycles"],  # what ran, as `scflow demo` reports it
         "ms_per_object": s["ms_per_object"],
         "baseline_ms_per_object": s["baseline"]["ms_per_object"],
         "ratio": s["baseline"]["ms_per_object"] / s["ms_per_object"],
@@ -57,7 +57,7 @@ def write_md(path: Path, doc: dict) -> None:
         "# Shipped refiner vs the learning-free baseline: time per object (`scflow demo`)",
         "",
         f"Machine: {hw.get('cpu', '?')} ({hw.get('cpu_count', '?')} cores), GPU: none used (device cpu), torch "
-        f"{hw.get('torch', '?')}; `--threads {doc['threads']} --cycles {doc['cycles']}`; "
+        f"{hw.get('torch', '?')}; `--threads {doc['threads']}`, cycles run {doc['cycles']}; "
         f"{doc['runs']} fresh processes per mode, alternating; "
         f"load average before / after {doc['load_before']} / {doc['load_after']}. "
         "Ratio = baseline ms / refiner ms in the same process (above 1: the refiner is faster).",
@@ -84,9 +84,10 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", default="1")
     ap.add_argument("--checkpoint", default="demo")
-    # Explicit, because a training checkpoint recommends no cycles and `scflow demo` then runs 1: session 22
-    # timed its candidate that way and reported the 2-cycle ship at about half its real network time.
-    ap.add_argument("--cycles", type=int, default=2, help="refinement cycles (the shipped default: 2)")
+    # A training checkpoint carries no inference record, so `scflow demo` runs it with 1 cycle: session 22 timed
+    # its candidate that way and reported the 2-cycle ship at about half its real network time. Give --cycles
+    # for such a candidate; the cycles that ran are written beside the times.
+    ap.add_argument("--cycles", type=int, default=None, help="refinement cycles (default: the checkpoint's)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/demo_refiner/speed"))
     a = ap.parse_args(argv)
     load_before = [round(x, 2) for x in os.getloadavg()]
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
         "command": "python benchmarks/demo_refiner/speed.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "hardware": {k: v for k, v in hardware().items() if k != "threads"},  # this process's, not the runs'
         "threads": a.threads,
-        "cycles": a.cycles,
+        "cycles": sorted({r["cycles"] for r in rows}),
         "runs": a.runs,
         "load_before": load_before,
         "load_after": [round(x, 2) for x in os.getloadavg()],
